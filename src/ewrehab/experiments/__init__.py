@@ -1,0 +1,1 @@
+"""Experiments that regenerate the paper's tables from simulation or analyse recordings."""

@@ -1,0 +1,1 @@
+"""Reading recordings (CSV, Parquet, XDF) at the edge, converting units to SI."""

@@ -1,0 +1,1 @@
+"""Simulated people: the seeded virtual subject that is the embedded default."""

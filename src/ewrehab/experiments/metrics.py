@@ -1,0 +1,128 @@
+"""Indicators of the fusion experiment: Table 1 (start/end force, duration), lead time (Eq 31),
+false onsets.
+
+Segments are intervals of detected intention, built from the detector's start/stop events.
+A fused segment is matched to the force-only segment it overlaps most (one to one); the lead
+at the start is ``t_start(force only) - t_start(fused)`` and likewise at the end, so a positive
+lead means the fused signal decided earlier. All times are in seconds, forces in newtons.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..fusion.intention import IntentEvent
+
+
+@dataclass(frozen=True)
+class Segment:
+    """An interval of intended motion, s; ``direction`` is +1 or -1."""
+
+    start_s: float
+    end_s: float
+    direction: int
+
+    @property
+    def duration_s(self) -> float:
+        return self.end_s - self.start_s
+
+
+def segments_from_events(events: list[IntentEvent], t_end_s: float) -> list[Segment]:
+    """Pair start/stop events into segments; one still open at the end closes at ``t_end_s``."""
+    segs: list[Segment] = []
+    start: IntentEvent | None = None
+    for ev in events:
+        if ev.kind == "start":
+            start = ev
+        elif start is not None:
+            segs.append(Segment(start.time_s, ev.time_s, start.direction))
+            start = None
+    if start is not None:
+        segs.append(Segment(start.time_s, t_end_s, start.direction))
+    return segs
+
+
+def _overlap(a: Segment, b: Segment) -> float:
+    return min(a.end_s, b.end_s) - max(a.start_s, b.start_s)
+
+
+def match_segments(fused: list[Segment], reference: list[Segment]) -> list[tuple[int, int]]:
+    """One-to-one pairs (i_fused, i_reference) of same-direction overlapping segments, greedy by overlap."""
+    cands = [
+        (_overlap(f, r), i, j)
+        for i, f in enumerate(fused)
+        for j, r in enumerate(reference)
+        if f.direction == r.direction and _overlap(f, r) > 0
+    ]
+    used_f: set[int] = set()
+    used_r: set[int] = set()
+    pairs = []
+    for _, i, j in sorted(cands, reverse=True):
+        if i not in used_f and j not in used_r:
+            pairs.append((i, j))
+            used_f.add(i)
+            used_r.add(j)
+    return sorted(pairs)
+
+
+@dataclass(frozen=True)
+class CycleLead:
+    """Lead of the fused detector over the force-only one for one cycle, s."""
+
+    fused: Segment
+    force_only: Segment
+
+    @property
+    def start_lead_s(self) -> float:
+        return self.force_only.start_s - self.fused.start_s
+
+    @property
+    def end_lead_s(self) -> float:
+        return self.force_only.end_s - self.fused.end_s
+
+    @property
+    def lead_s(self) -> float:
+        """Eq 31's per-cycle term (t_start + t_end) / 2."""
+        return 0.5 * (self.start_lead_s + self.end_lead_s)
+
+
+@dataclass(frozen=True)
+class FusionIndicators:
+    """Table 1 row plus lead time and false onsets for one fused signal."""
+
+    start_force_n: float
+    end_force_n: float
+    duration_s: float
+    lead_time_s: float
+    start_lead_s: float
+    end_lead_s: float
+    cycles: int
+    false_onsets: int
+    leads: tuple[CycleLead, ...]
+
+
+def evaluate_fusion(t_s: np.ndarray, measured_n: np.ndarray, fused: list[Segment],
+                    force_only: list[Segment]) -> FusionIndicators:
+    """Table 1 indicators and Eq 31 lead for fused segments against force-only segments.
+
+    The start and end forces are the measured force, interpolated at the fused segment's
+    start and end instants, averaged over the matched cycles. Unmatched fused segments are
+    false onsets.
+    """
+    pairs = match_segments(fused, force_only)
+    leads = tuple(CycleLead(fused[i], force_only[j]) for i, j in pairs)
+    matched = [fused[i] for i, _ in pairs]
+    nan = float("nan")
+    if matched:
+        starts = np.interp([s.start_s for s in matched], t_s, measured_n)
+        ends = np.interp([s.end_s for s in matched], t_s, measured_n)
+        row = (float(np.mean(np.abs(starts))), float(np.mean(np.abs(ends))),
+               float(np.mean([s.duration_s for s in matched])))
+        lead = (float(np.mean([c.lead_s for c in leads])), float(np.mean([c.start_lead_s for c in leads])),
+                float(np.mean([c.end_lead_s for c in leads])))
+    else:
+        row = (nan, nan, nan)
+        lead = (nan, nan, nan)
+    return FusionIndicators(*row, *lead, cycles=len(pairs), false_onsets=len(fused) - len(pairs), leads=leads)

@@ -1,0 +1,167 @@
+"""The force-sEMG fusion experiment (paper section 4.1, Table 1, Eq 31) on the virtual subject.
+
+One seeded subject performs the pulse-force protocol. The first ``calibration_cycles`` cycles
+(one block of 10 by default) and the rest before them calibrate: the force sensor is tared on
+the lead-in rest, the active-segment thresholds are learnt there, and the biceps RMS->force
+model is fitted on the calibration samples. The remaining cycles are evaluated, once per Kalman
+gain, with the same :class:`~ewrehab.fusion.chain.IntentionChain` the robot runs. The force-only
+detector is the same intention detector on the measured force (identical to gain 1).
+A further run with the gain applied per sample (the "naive" design) shows what that loses.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from ..errors import UserInputError
+from ..fusion.chain import ChainConfig, ChainOutput, FusedChannel, IntentionChain
+from ..fusion.intention import detect_intention
+from ..sensing.emg_filter import filter_emg
+from ..sensing.emg_force import QuadraticForceModel
+from ..sensing.envelope import sliding_rms
+from ..subject.protocol import ProtocolConfig
+from ..subject.virtual import SubjectRecording, VirtualSubject
+from .metrics import FusionIndicators, Segment, evaluate_fusion, segments_from_events
+
+PAPER_TABLE1 = [
+    {"gain": 0.3, "start_force_n": 0.90, "end_force_n": 2.84, "duration_s": 0.953},
+    {"gain": 0.4, "start_force_n": 0.75, "end_force_n": 3.32, "duration_s": 0.940},
+    {"gain": 0.5, "start_force_n": 0.63, "end_force_n": 5.00, "duration_s": 0.869},
+    {"gain": 0.6, "start_force_n": 0.61, "end_force_n": 5.96, "duration_s": 0.817},
+    {"gain": 1.0, "start_force_n": 2.00, "end_force_n": 2.00, "duration_s": 0.933},
+]
+PAPER_LEAD_MS = 102.5
+BLOCK_SAMPLES = 2000
+
+
+class FusionExperimentConfig(BaseModel):
+    """What to run; the chain's defaults are the paper's where it gives them."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    seed: int = 0
+    cycles: int = Field(30, ge=2, le=10000)
+    calibration_cycles: int = Field(10, ge=1)
+    gains: tuple[float, ...] = (0.3, 0.4, 0.5, 0.6, 1.0)
+    naive_gain: float | None = Field(0.4, description="gain of the per-sample ablation; None skips it")
+    chain: ChainConfig = ChainConfig(min_duration_ms=20.0)
+    protocol: ProtocolConfig = ProtocolConfig()
+
+    @model_validator(mode="after")
+    def _enough_cycles(self) -> "FusionExperimentConfig":
+        if self.cycles <= self.calibration_cycles:
+            raise ValueError(f"cycles ({self.cycles}) must exceed calibration_cycles ({self.calibration_cycles})")
+        return self
+
+
+@dataclass
+class GainRun:
+    """One gain's chain output and indicators on the evaluation cycles."""
+
+    gain: float
+    period_ms: float
+    output: ChainOutput
+    fused_segments: list[Segment]
+    indicators: FusionIndicators
+
+    def row(self) -> dict:
+        """Table 1 row (JSON-ready), lead in ms."""
+        ind = self.indicators
+        return {
+            "gain": self.gain,
+            "start_force_n": ind.start_force_n,
+            "end_force_n": ind.end_force_n,
+            "duration_s": ind.duration_s,
+            "lead_time_ms": 1e3 * ind.lead_time_s,
+            "start_lead_ms": 1e3 * ind.start_lead_s,
+            "end_lead_ms": 1e3 * ind.end_lead_s,
+            "cycles": ind.cycles,
+            "false_onsets": ind.false_onsets,
+        }
+
+
+@dataclass
+class FusionResult:
+    """Everything the report needs."""
+
+    config: FusionExperimentConfig
+    recording: SubjectRecording
+    model: QuadraticForceModel
+    eval_start_s: float
+    force_only_segments: list[Segment]
+    runs: list[GainRun]
+    naive: GainRun | None
+    rest_false_onsets_force_only: int
+    segments_biceps: list[tuple[float, float]]
+
+    def table1(self) -> list[dict]:
+        return [r.row() for r in self.runs]
+
+
+def _evaluation(segs: list[Segment], t0: float) -> list[Segment]:
+    return [s for s in segs if s.start_s >= t0]
+
+
+def run_fusion_experiment(config: FusionExperimentConfig = FusionExperimentConfig(),
+                          progress: Callable[[int], None] | None = None) -> FusionResult:
+    """Simulate, calibrate and evaluate; ``progress(n)`` is called with samples processed."""
+    cc = config.chain
+    subject = VirtualSubject(seed=config.seed, protocol=config.protocol)
+    rec = subject.simulate(n_cycles=config.cycles, fs_hz=cc.fs_hz)
+    if len(rec.cycles) <= config.calibration_cycles:
+        raise UserInputError("the run has no cycles left after calibration")
+    fs = rec.fs_hz
+    first_onset = rec.cycles[0][0]
+    eval_start = rec.cycles[config.calibration_cycles][0] - 0.3
+    rest = rec.t < first_onset - 0.05
+    cal = rec.t < eval_start
+
+    measured = rec.measured_elbow_force()
+    filt = filter_emg(rec.emg, fs, low_hz=cc.band_low_hz, high_hz=cc.band_high_hz, order=cc.filter_order,
+                      notch_hz=cc.notch_hz)
+    rms = sliding_rms(filt, fs, cc.rms_window_ms)
+    model = QuadraticForceModel("biceps", direction=1).fit(rms[cal, 0], measured[cal])
+
+    def run_chain(chain_cfg: ChainConfig) -> tuple[ChainOutput, IntentionChain]:
+        """The robot's chain over the whole recording, block by block."""
+        chain = IntentionChain(chain_cfg, [FusedChannel("elbow", [(0, model)])], geometry=rec.geometry)
+        chain.fit_rest(rec.emg[rest], rec.force_sensor[rest], rec.q[rest])
+        parts = []
+        for i in range(0, len(rec.t), BLOCK_SAMPLES):
+            sl = slice(i, i + BLOCK_SAMPLES)
+            parts.append(chain.process_block(rec.emg[sl], f_sensor=rec.force_sensor[sl], q=rec.q[sl]))
+            if progress is not None:
+                progress(len(rec.t[sl]))
+        return ChainOutput.concat(parts), chain
+
+    t_end = float(rec.t[-1])
+    base, base_chain = run_chain(cc.model_copy(update={"gain": 1.0}))
+    f_meas = base.f_measured[:, 0]
+    force_only_all = segments_from_events(detect_intention(f_meas, fs, threshold=cc.threshold_n,
+                                                           hysteresis=cc.hysteresis_n,
+                                                           min_duration_ms=cc.min_duration_ms)[1], t_end)
+    force_only = _evaluation(force_only_all, eval_start)
+
+    def gain_run(gain: float, period_ms: float) -> GainRun:
+        out, chain = run_chain(cc.model_copy(update={"gain": gain, "fusion_period_ms": period_ms}))
+        segs = _evaluation(segments_from_events(out.events[0], t_end), eval_start)
+        return GainRun(gain, period_ms, out, segs, evaluate_fusion(rec.t, f_meas, segs, force_only))
+
+    runs = [gain_run(g, cc.fusion_period_ms) for g in config.gains]
+    naive = None if config.naive_gain is None else gain_run(config.naive_gain, 1e3 / fs)
+    in_rest = [s for s in force_only_all if not any(c[0] - 0.3 <= s.start_s <= c[1] + 0.3 for c in rec.cycles)]
+    return FusionResult(config, rec, model, eval_start, force_only, runs, naive, len(in_rest),
+                        base_chain.segments[0])
+
+
+def total_samples(config: FusionExperimentConfig) -> int:
+    """Samples the experiment streams through the chain (for a progress bar), approximate."""
+    p = config.protocol
+    n_runs = len(config.gains) + 1 + (config.naive_gain is not None)
+    blocks = int(np.ceil(config.cycles / p.cycles_per_block))
+    duration = p.lead_in_s + config.cycles * p.cycle_period_s + blocks * p.rest_s
+    return int(n_runs * duration * config.chain.fs_hz)

@@ -1,0 +1,310 @@
+"""The composed per-tick intention chain: sensor force -> joint-equivalent handle force,
+sEMG -> filter -> RMS -> force model, Kalman fusion, intention; plus active segments.
+
+Every stage is the stage module's own njit ``*_tick`` kernel, called in order inside one jitted
+:func:`chain_tick`, so one 1 kHz tick is one Python call. :meth:`IntentionChain.step` and
+:meth:`IntentionChain.process_block` run :func:`chain_block` (a loop over ``chain_tick``); the
+robot's loop and an experiment therefore run the same code.
+
+Fused channels (N at the handle): the elbow (torque row 0 divided by the elbow lever, from
+the biceps model) and optionally the radioulnar joint (torque row 2 divided by n, i.e.
+``-f_y`` of Eq 13, from supinator minus pronator teres). A recording with a 1-D force column
+feeds the measured force directly instead of the sensor vector.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from numba import njit
+from pydantic import BaseModel, ConfigDict, Field
+
+from ..errors import UserInputError
+from ..sensing.emg_filter import design_emg_sos, filter_emg, sos_tick
+from ..sensing.emg_force import QuadraticForceModel, quadratic_tick
+from ..sensing.envelope import ms_to_samples, sliding_rms_state, sliding_rms_tick
+from ..sensing.force_torque import (ForceTorqueConverter, HandleGeometry, force_torque_tick, pack_params,
+                                    pose_into)
+from ..sensing.segments import (S_DONE, S_DONE_END, S_DONE_START, ActiveSegmentDetector, segment_state,
+                                segment_tick)
+from .intention import IntentEvent, IntentionDetector, intention_tick
+from .kalman import KalmanFusion, kalman_tick
+
+
+class ChainConfig(BaseModel):
+    """Parameters of the intention chain (units in the names; SI otherwise)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    fs_hz: float = Field(1000.0, ge=500.0, description="sampling rate")
+    band_low_hz: float = Field(20.0, gt=0.0)
+    band_high_hz: float = Field(450.0, gt=0.0)
+    filter_order: int = Field(4, ge=1, le=8)
+    notch_hz: float | None = Field(50.0, description="mains notch, 50 or 60 Hz; None for none")
+    rms_window_ms: float = Field(100.0, gt=0.0, description="Eq 16 RMS window")
+    segment_window_ms: float = Field(100.0, gt=0.0, description="Eq 15 W_Time")
+    segment_step_ms: float = Field(50.0, gt=0.0, description="Eq 15 W_Trans")
+    gain: float = Field(0.4, gt=0.0, le=1.0, description="Kalman gain per fusion period")
+    fusion_period_ms: float = Field(50.0, gt=0.0, description="period over which `gain` applies")
+    threshold_n: float = Field(2.0, gt=0.0, description="intention threshold, force units")
+    hysteresis_n: float = Field(0.0, ge=0.0)
+    min_duration_ms: float = Field(0.0, ge=0.0)
+
+
+@dataclass
+class FusedChannel:
+    """One fused force channel: the muscles that estimate it and where its measurement comes from.
+
+    ``terms`` pairs an sEMG channel index with a fitted force model; the model's ``direction``
+    signs its contribution. ``torque_row`` picks elbow (0), wrist (1) or radioulnar (2);
+    ``lever_m`` divides that torque into a handle force, 0 meaning the pose-dependent elbow lever.
+    """
+
+    name: str
+    terms: list[tuple[int, QuadraticForceModel]]
+    torque_row: int = 0
+    lever_m: float = 0.0
+    bidirectional: bool = False
+
+
+@njit(cache=True, nogil=True)
+def chain_tick(sos, zi, rms_buf, rms_st, seg_on, seg_par, seg_buf, seg_mast, seg_st,
+               coef, term_emg, term_ch, term_sign, term_floor, ft_par, ch_row, ch_lever,
+               kf_q, kf_r, kf_st, f_prev, int_par, int_st, ev,
+               emg, f_sensor, q, f_meas_in, use_sensor, out):
+    """One sample through the whole chain; all state arrays are updated in place.
+
+    ``out`` = [emg_filtered (k), rms (k), active (k), f_emg (m), f_meas (m), fused (m), intent (m)];
+    ``ev`` (m, 3) receives each channel's intention event of this sample.
+    """
+    k = emg.shape[0]
+    m = f_meas_in.shape[0]
+    o_rms, o_act, o_fe = k, 2 * k, 3 * k
+    o_fm, o_fu, o_in = o_fe + m, o_fe + 2 * m, o_fe + 3 * m
+    for c in range(k):
+        y = sos_tick(sos, zi[c], emg[c])
+        out[c] = y
+        out[o_rms + c] = sliding_rms_tick(rms_buf[c], rms_st[c], y)
+        out[o_act + c] = segment_tick(seg_par[c], seg_buf[c], seg_mast[c], seg_st[c], y) if seg_on else 0.0
+    if use_sensor:
+        tau = np.empty(3)
+        force_torque_tick(ft_par, f_sensor, q, tau)
+    for j in range(m):
+        out[o_fe + j] = 0.0
+    for t in range(term_emg.shape[0]):
+        j = term_ch[t]
+        out[o_fe + j] += term_sign[t] * quadratic_tick(coef[t], out[o_rms + term_emg[t]], term_floor[t])
+    for j in range(m):
+        if use_sensor:
+            lever = ch_lever[j]
+            if lever <= 0.0:
+                T = np.empty((3, 3))
+                RS = np.empty((3, 3))
+                opp = np.empty(3)
+                pose_into(ft_par, q, T, RS, opp)
+                lever = math.hypot(opp[1], opp[2])
+            fm = tau[ch_row[j]] / lever
+        else:
+            fm = f_meas_in[j]
+        out[o_fm + j] = fm
+        fe = out[o_fe + j]
+        fused = kalman_tick(kf_st[j], kf_q, kf_r, fe - f_prev[j], fm)
+        f_prev[j] = fe
+        out[o_fu + j] = fused
+        out[o_in + j] = intention_tick(int_st[j], int_par[j], fused, ev[j])
+
+
+@njit(cache=True, nogil=True)
+def chain_block(sos, zi, rms_buf, rms_st, seg_on, seg_par, seg_buf, seg_mast, seg_st,
+                coef, term_emg, term_ch, term_sign, term_floor, ft_par, ch_row, ch_lever,
+                kf_q, kf_r, kf_st, f_prev, int_par, int_st,
+                emg, f_sensor, q, f_meas, use_sensor, out, events, segs, counts):
+    """:func:`chain_tick` over n samples.
+
+    ``events`` rows are [channel, code, direction, crossing index] and ``segs`` rows
+    [sEMG channel, start index, end index] (indices count from reset); ``counts`` receives
+    the number of rows written to each.
+    """
+    m = f_meas.shape[1]
+    k = emg.shape[1]
+    ev = np.zeros((m, 3))
+    n_ev = 0
+    n_seg = 0
+    for i in range(emg.shape[0]):
+        chain_tick(sos, zi, rms_buf, rms_st, seg_on, seg_par, seg_buf, seg_mast, seg_st,
+                   coef, term_emg, term_ch, term_sign, term_floor, ft_par, ch_row, ch_lever,
+                   kf_q, kf_r, kf_st, f_prev, int_par, int_st, ev,
+                   emg[i], f_sensor[i], q[i], f_meas[i], use_sensor, out[i])
+        for j in range(m):
+            if ev[j, 0] != 0.0:
+                events[n_ev, 0] = j
+                events[n_ev, 1], events[n_ev, 2], events[n_ev, 3] = ev[j, 0], ev[j, 1], ev[j, 2]
+                n_ev += 1
+        if seg_on:
+            for c in range(k):
+                if seg_st[c, S_DONE] > 0.5:
+                    segs[n_seg, 0], segs[n_seg, 1], segs[n_seg, 2] = c, seg_st[c, S_DONE_START], seg_st[c, S_DONE_END]
+                    n_seg += 1
+    counts[0] = n_ev
+    counts[1] = n_seg
+
+
+@dataclass
+class ChainOutput:
+    """Per-sample outputs of a block: sEMG in V, forces in N, intent in {-1, 0, +1}."""
+
+    emg_filtered: np.ndarray
+    rms: np.ndarray
+    active: np.ndarray
+    f_emg: np.ndarray
+    f_measured: np.ndarray
+    fused: np.ndarray
+    intent: np.ndarray
+    events: list[list[IntentEvent]] = field(default_factory=list)
+
+    @classmethod
+    def concat(cls, parts: list["ChainOutput"]) -> "ChainOutput":
+        """Join consecutive blocks."""
+        names = ["emg_filtered", "rms", "active", "f_emg", "f_measured", "fused", "intent"]
+        arrays = {n: np.concatenate([getattr(p, n) for p in parts]) for n in names}
+        m = parts[0].fused.shape[1]
+        events = [[e for p in parts for e in p.events[j]] for j in range(m)]
+        return cls(**arrays, events=events)
+
+
+class IntentionChain:
+    """Streaming sensing + fusion + intention for k sEMG channels and m fused force channels.
+
+    Call :meth:`fit_rest` once on rest data (sensor tare, active-segment thresholds), then
+    :meth:`step` each tick or :meth:`process_block` on blocks. Intention events collect in
+    ``events`` (per fused channel) and completed active segments in ``segments`` (per sEMG
+    channel, (start_s, end_s)); times count from the last :meth:`reset`. The tare and
+    thresholds survive :meth:`reset`.
+    """
+
+    def __init__(self, config: ChainConfig, channels: list[FusedChannel], n_emg: int = 3,
+                 geometry: HandleGeometry | None = None, segment_params: dict | None = None) -> None:
+        if not channels:
+            raise UserInputError("the chain needs at least one fused channel")
+        for ch in channels:
+            for e, model in ch.terms:
+                if not 0 <= e < n_emg:
+                    raise UserInputError(f"channel {ch.name}: sEMG index {e} out of range 0..{n_emg - 1}")
+                if not hasattr(model, "coef_"):
+                    raise UserInputError(f"channel {ch.name}: force model for sEMG {e} is not fitted")
+        self.config = config
+        self.channels = channels
+        self.n_emg = n_emg
+        self.geometry = geometry or HandleGeometry()
+        self.segment_params = dict(segment_params or {})
+        c = config
+        self.sos = design_emg_sos(c.fs_hz, c.band_low_hz, c.band_high_hz, c.filter_order, c.notch_hz)
+        self.rms_n = ms_to_samples(c.rms_window_ms, c.fs_hz, "rms_window_ms")
+        terms = [(e, j, model) for j, ch in enumerate(channels) for e, model in ch.terms]
+        self.coef = np.array([m.coef_ for _, _, m in terms], dtype=np.float64).reshape(-1, 3)
+        self.term_emg = np.array([e for e, _, _ in terms], dtype=np.int64)
+        self.term_ch = np.array([j for _, j, _ in terms], dtype=np.int64)
+        self.term_sign = np.array([float(m.direction) for _, _, m in terms])
+        self.term_floor = np.array([m.floor_n for _, _, m in terms])
+        self.ch_row = np.array([ch.torque_row for ch in channels], dtype=np.int64)
+        self.ch_lever = np.array([ch.lever_m for ch in channels], dtype=np.float64)
+        self.kalman = KalmanFusion(c.fs_hz, c.gain, c.fusion_period_ms, n_channels=len(channels))
+        self.detectors = [IntentionDetector(c.fs_hz, c.threshold_n, c.hysteresis_n, c.min_duration_ms,
+                                            ch.bidirectional) for ch in channels]
+        self.int_par = np.vstack([d.params for d in self.detectors])
+        self.ft_par = pack_params(self.geometry)
+        self.segmenters: list[ActiveSegmentDetector] | None = None
+        self.seg_par = np.zeros((n_emg, 8))
+        self.reset()
+
+    @property
+    def n_fused(self) -> int:
+        return len(self.channels)
+
+    def fit_rest(self, emg_rest: np.ndarray | None = None, f_sensor_rest: np.ndarray | None = None,
+                 q_rest: np.ndarray | None = None) -> "IntentionChain":
+        """Tare the force sensor and learn active-segment thresholds from rest data. Returns self."""
+        if f_sensor_rest is not None:
+            conv = ForceTorqueConverter(self.geometry).tare(f_sensor_rest, q_rest)
+            self.ft_par = pack_params(self.geometry, conv.bias_)
+        if emg_rest is not None:
+            c = self.config
+            filt = filter_emg(np.asarray(emg_rest, dtype=np.float64).reshape(-1, self.n_emg), c.fs_hz,
+                              low_hz=c.band_low_hz, high_hz=c.band_high_hz, order=c.filter_order, notch_hz=c.notch_hz)
+            skip = min(len(filt) // 4, int(0.2 * c.fs_hz))  # drop the filter's start-up transient
+            self.segmenters = [
+                ActiveSegmentDetector(c.fs_hz, c.segment_window_ms, c.segment_step_ms, **self.segment_params).fit(filt[skip:, e])
+                for e in range(self.n_emg)
+            ]
+            self.seg_par = np.vstack([s.params_ for s in self.segmenters])
+        self.reset()
+        return self
+
+    def reset(self, f0: np.ndarray | float = 0.0) -> None:
+        """Back to rest: filters empty, fused force at ``f0`` (N), no intent, time 0."""
+        k, m = self.n_emg, self.n_fused
+        self.zi = np.zeros((k, self.sos.shape[0], 2))
+        self.rms_buf, self.rms_st = sliding_rms_state(k, self.rms_n)
+        seg_n = ms_to_samples(self.config.segment_window_ms, self.config.fs_hz, "segment_window_ms")
+        parts = [segment_state(seg_n) for _ in range(k)]
+        self.seg_buf = np.vstack([p[0] for p in parts])
+        self.seg_mast = np.vstack([p[1] for p in parts])
+        self.seg_st = np.vstack([p[2] for p in parts])
+        self.kalman.reset(x0=f0, f_emg0=0.0)
+        for d in self.detectors:
+            d.reset()
+        self.int_st = np.vstack([d.state for d in self.detectors])
+        self.events: list[list[IntentEvent]] = [[] for _ in range(m)]
+        self.segments: list[list[tuple[float, float]]] = [[] for _ in range(k)]
+
+    def _args(self):
+        return (self.sos, self.zi, self.rms_buf, self.rms_st, self.segmenters is not None, self.seg_par,
+                self.seg_buf, self.seg_mast, self.seg_st, self.coef, self.term_emg, self.term_ch,
+                self.term_sign, self.term_floor, self.ft_par, self.ch_row, self.ch_lever,
+                self.kalman.q, self.kalman.r, self.kalman.state, self.kalman.f_emg_prev,
+                self.int_par, self.int_st)
+
+    def process_block(self, emg: np.ndarray, f_measured: np.ndarray | None = None,
+                      f_sensor: np.ndarray | None = None, q: np.ndarray | None = None) -> ChainOutput:
+        """Run n samples: sEMG (n, k) V and either ``f_measured`` (n, m) N or ``f_sensor`` (n, 3) N
+        with joint angles ``q`` (n, 3) rad."""
+        emg2 = np.ascontiguousarray(np.asarray(emg, dtype=np.float64).reshape(-1, self.n_emg))
+        n, k, m = emg2.shape[0], self.n_emg, self.n_fused
+        use_sensor = f_sensor is not None
+        if use_sensor:
+            fs = np.ascontiguousarray(np.asarray(f_sensor, dtype=np.float64).reshape(n, 3))
+            qq = np.ascontiguousarray(np.broadcast_to(np.asarray(q if q is not None else np.zeros(3), dtype=np.float64), (n, 3)))
+            fm = np.zeros((n, m))
+        elif f_measured is not None:
+            fm = np.ascontiguousarray(np.asarray(f_measured, dtype=np.float64).reshape(n, m))
+            fs = np.zeros((n, 3))
+            qq = fs
+        else:
+            raise UserInputError("give either the measured force or the force-sensor reading")
+        out = np.empty((n, 3 * k + 4 * m))
+        rows = np.empty((n * m, 4))
+        segs = np.empty((n * k if self.segmenters is not None else 0, 3))
+        counts = np.zeros(2, dtype=np.int64)
+        chain_block(*self._args(), emg2, fs, qq, fm, use_sensor, out, rows, segs, counts)
+        fs_hz = self.config.fs_hz
+        new: list[list[IntentEvent]] = [[] for _ in range(m)]
+        for j, code, d, idx in rows[:counts[0]]:
+            new[int(j)].append(IntentEvent("start" if code > 0 else "stop", int(d), idx / fs_hz))
+        for j in range(m):
+            self.events[j].extend(new[j])
+        for c, a, b in segs[:counts[1]]:
+            self.segments[int(c)].append((a / fs_hz, b / fs_hz))
+        o = 3 * k
+        return ChainOutput(out[:, :k], out[:, k:2 * k], out[:, 2 * k:o] > 0.5, out[:, o:o + m],
+                           out[:, o + m:o + 2 * m], out[:, o + 2 * m:o + 3 * m],
+                           out[:, o + 3 * m:].astype(np.int64), new)
+
+    def step(self, emg: np.ndarray, f_measured: np.ndarray | None = None,
+             f_sensor: np.ndarray | None = None, q: np.ndarray | None = None) -> ChainOutput:
+        """One tick (the same kernel as :meth:`process_block` on a block of one)."""
+        return self.process_block(np.asarray(emg).reshape(1, -1),
+                                  None if f_measured is None else np.asarray(f_measured).reshape(1, -1),
+                                  None if f_sensor is None else np.asarray(f_sensor).reshape(1, 3),
+                                  None if q is None else np.asarray(q).reshape(1, 3))

@@ -1,0 +1,82 @@
+"""The composed chain runs the stage kernels: its outputs equal the stages run one by one."""
+import numpy as np
+import pytest
+
+from ewrehab.fusion.chain import ChainConfig, FusedChannel, IntentionChain
+from ewrehab.fusion.intention import detect_intention
+from ewrehab.fusion.kalman import KalmanFusion, fuse_forces
+from ewrehab.sensing.emg_filter import filter_emg
+from ewrehab.sensing.emg_force import QuadraticForceModel
+from ewrehab.sensing.envelope import sliding_rms
+from ewrehab.sensing.force_torque import ForceTorqueConverter, elbow_lever_m
+from ewrehab.subject.virtual import VirtualSubject
+
+
+@pytest.fixture(scope="module")
+def rec():
+    return VirtualSubject(seed=3).simulate(n_cycles=4)
+
+
+def _model():
+    m = QuadraticForceModel("biceps")
+    m.coef_ = np.array([0.0, 2e4, 3e7])
+    return m
+
+
+def test_chain_equals_stages_in_sequence(rec):
+    fs = rec.fs_hz
+    cfg = ChainConfig(gain=0.4)
+    model = _model()
+    chain = IntentionChain(cfg, [FusedChannel("elbow", [(0, model)])], geometry=rec.geometry)
+    rest = rec.t < rec.cycles[0][0] - 0.05
+    chain.fit_rest(rec.emg[rest], rec.force_sensor[rest], rec.q[rest])
+    out = chain.process_block(rec.emg, f_sensor=rec.force_sensor, q=rec.q)
+
+    filt = filter_emg(rec.emg, fs, notch_hz=50.0)
+    np.testing.assert_array_equal(out.emg_filtered, filt)
+    rms = sliding_rms(filt, fs, 100.0)
+    np.testing.assert_array_equal(out.rms, rms)
+    np.testing.assert_allclose(out.f_emg[:, 0], model.predict(rms[:, 0]), rtol=1e-12, atol=1e-12)
+    tau = ForceTorqueConverter(rec.geometry).tare(rec.force_sensor[rest], rec.q[rest]).process_block(rec.force_sensor, rec.q)
+    lever = np.array([elbow_lever_m(q, rec.geometry) for q in rec.q])
+    np.testing.assert_allclose(out.f_measured[:, 0], tau[:, 0] / lever, rtol=1e-12, atol=1e-12)
+    kf = KalmanFusion(fs, gain=0.4)  # from rest, as the chain starts
+    fused = kf.process_block(out.f_emg, out.f_measured)[:, 0]
+    np.testing.assert_allclose(out.fused[:, 0], fused, rtol=1e-12, atol=1e-12)
+    tail = slice(len(fused) // 2, None)  # the batch form, started at the first sample, agrees once settled
+    np.testing.assert_allclose(fuse_forces(out.f_emg[:, 0], out.f_measured[:, 0], fs, gain=0.4)[tail], fused[tail], atol=1e-9)
+    intent, events = detect_intention(out.fused[:, 0], fs)
+    np.testing.assert_array_equal(out.intent[:, 0], intent)
+    assert [(e.kind, round(e.time_s, 9)) for e in chain.events[0]] == [(e.kind, round(e.time_s, 9)) for e in events]
+    assert len(chain.events[0]) >= 8
+    assert len(chain.segments) == 3 and len(chain.segments[0]) >= 1
+
+
+def test_step_equals_random_blocks(rec):
+    n = 3000
+    cfg = ChainConfig(gain=0.5, min_duration_ms=10.0)
+    chans = [FusedChannel("elbow", [(0, _model())]), FusedChannel("radioulnar", [(2, _model())], 2, 0.008, True)]
+    a = IntentionChain(cfg, chans, geometry=rec.geometry).fit_rest(rec.emg[:1500])
+    b = IntentionChain(cfg, chans, geometry=rec.geometry).fit_rest(rec.emg[:1500])
+    ref = a.process_block(rec.emg[:n], f_sensor=rec.force_sensor[:n], q=rec.q[:n])
+    rng = np.random.default_rng(0)
+    i, fused = 0, []
+    while i < n:
+        k = 1 if rng.random() < 0.3 else int(rng.integers(2, 300))
+        if k == 1:
+            o = b.step(rec.emg[i], f_sensor=rec.force_sensor[i], q=rec.q[i])
+        else:
+            o = b.process_block(rec.emg[i:i + k], f_sensor=rec.force_sensor[i:i + k], q=rec.q[i:i + k])
+        fused.append(o.fused)
+        i += k
+    np.testing.assert_array_equal(np.vstack(fused)[:n], ref.fused)
+    assert a.events == b.events and a.segments == b.segments
+
+
+def test_measured_force_mode_and_unit_gain():
+    rng = np.random.default_rng(1)
+    emg = rng.normal(0, 1e-4, (2000, 1))
+    force = np.abs(np.sin(np.arange(2000) / 200.0)) * 6
+    chain = IntentionChain(ChainConfig(gain=1.0), [FusedChannel("f", [(0, _model())])], n_emg=1)
+    out = chain.process_block(emg, f_measured=force.reshape(-1, 1))
+    np.testing.assert_array_equal(out.fused[:, 0], force)

@@ -9,7 +9,7 @@ import pytest
 from scipy import signal
 
 from ewrehab.errors import UserInputError
-from ewrehab.sensing.force_torque import ForceTorqueConverter, torque_matrix
+from ewrehab.sensing.force_torque import ForceTorqueConverter, sensor_force_for_torques, torque_matrix
 from ewrehab.subject.protocol import ProtocolConfig
 from ewrehab.subject.virtual import EMG_CHANNELS, SetupConfig, SubjectParams, VirtualSubject
 
@@ -120,6 +120,12 @@ def test_bad_input_raises_user_input_error():
         ProtocolConfig(rise_fraction=0.5, hold_fraction=0.4, release_fraction=0.3)
     with pytest.raises(UserInputError):
         SubjectParams(max_torque_nm=(0.0, 5.0, 5.0))
+    with pytest.raises(UserInputError):
+        SubjectParams.draw(-1)
+    with pytest.raises(UserInputError):
+        SubjectParams.draw(0, no_such_field=1.0)
+    with pytest.raises(UserInputError):
+        VirtualSubject(seed=0).simulate(duration_s=1.0, fs_hz=200.0)  # sEMG band above Nyquist
 
 
 # --- protocol ---------------------------------------------------------------------------------
@@ -351,6 +357,10 @@ def test_radioulnar_chain_recovered_from_the_sensor():
     tau = conv.process_block(r.force_sensor, r.q)
     assert np.allclose(tau[:, [0, 2]], r.tau_muscle[:, [0, 2]], atol=1e-9)
     assert np.abs(r.tau_muscle[:, 2]).max() > 0.2
+    # where T is regular the handle force is the one sensor_force_for_torques gives for its torques
+    for i in np.nonzero(np.abs(r.q[:, 2]) > 0.1)[0][::500]:
+        tau_i = torque_matrix(r.q[i], setup.geometry) @ r.force_true[i]
+        assert np.allclose(sensor_force_for_torques(tau_i, r.q[i], setup.geometry), r.force_true[i], atol=1e-9)
 
 
 def test_to_frame_columns_and_measured_force(rec20):

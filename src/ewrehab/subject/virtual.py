@@ -5,12 +5,12 @@ Per sample (one numba kernel, :func:`subject_tick`): protocol drive -> first-ord
 activation dynamics (Thelen 2003 form) -> (a) sEMG = activation-modulated, band-limited
 noise whose spectrum slides down with fatigue, plus crosstalk, baseline noise, mains and
 motion drift; (b) force = muscle force curve of the activation delayed by the
-electromechanical delay -> joint torques -> prescribed joint angles. The torques are mapped to
-the sensor-frame handle force with ``sensor_force_for_torques`` at the current pose and read
-by a sensor model (bias, noise, quantisation; :func:`sensor_tick`). SI units throughout.
+electromechanical delay -> joint torques -> prescribed joint angles -> the sensor-frame handle
+force at the current pose (:func:`handle_force_for_torques`, on ``force_torque.pose_into``) ->
+the sensor reading (handle weight, bias, noise, quantisation). SI units throughout.
 
 ``simulate`` is ``start`` followed by one ``process_block`` over the whole run; ``step`` is
-``process_block`` of one sample; all run the same kernels, so they agree exactly. Random
+``process_block`` of one sample; all run the same kernel, so they agree exactly. Random
 numbers come from numpy ``Generator(PCG64)`` streams spawned from the seed, drawn in the same
 order whatever the block size. See ``docs/virtual_subject.md`` for the parameters and sources.
 """
@@ -29,11 +29,10 @@ from ..errors import UserInputError
 from ..sensing.emg_filter import sos_tick
 from ..sensing.force_torque import P_WEIGHT as FT_WEIGHT
 from ..sensing.force_torque import ForceTorqueConverter, HandleGeometry, elbow_lever_m, pack_params, pose_into
-from .protocol import ONSET, RELEASE_END, RISE_END, HOLD_END, DRIVE_PEAK, MUSCLE, PERIOD_END, DIRECTION
+from .protocol import DIRECTION, DRIVE_PEAK, HOLD_END, MUSCLE, ONSET, PERIOD_END, RELEASE_END, RISE_END
 from .protocol import ConfigModel, ProtocolConfig, PulseSchedule
 
 EMG_CHANNELS = ("biceps", "pronator_teres", "supinator")
-JOINTS = ("elbow", "wrist", "radioulnar")
 Vec3 = tuple[float, float, float]
 
 # --- packed parameter layout of the kernels --------------------------------------------------
@@ -156,6 +155,8 @@ class SetupConfig(ConfigModel):
 
 def _streams(seed: int) -> list[np.random.Generator]:
     """Independent PCG64 streams: subject draw, protocol schedule, physiology noise, sensor noise."""
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise UserInputError(f"seed must be a non-negative integer, got {seed!r}")
     return [np.random.Generator(np.random.PCG64(s)) for s in np.random.SeedSequence(seed).spawn(4)]
 
 
@@ -503,6 +504,8 @@ class VirtualSubject:
         chp[:, C_BASE], chp[:, C_MAINS_A] = sp.baseline_noise_v, sp.mains_amplitude_v
         chp[:, C_MAINS_PH], chp[:, C_DRIFT_REST] = sp.mains_phase_rad, sp.drift_rest_v
         chp[:, C_DRIFT_MOT] = sp.drift_motion_v_per_rad_s
+        if not su.mains_hz < 0.5 * fs_hz:
+            raise UserInputError(f"mains at {su.mains_hz:g} Hz is above Nyquist at fs={fs_hz:g} Hz")
         if not sp.drift_corner_hz < 0.5 * fs_hz:
             raise UserInputError(f"drift corner {sp.drift_corner_hz:g} Hz is above Nyquist at fs={fs_hz:g} Hz")
         fresh = [emg_shape_sos(c, sp.emg_highpass_hz, fs_hz) for c in sp.emg_corner_hz]

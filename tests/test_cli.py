@@ -99,3 +99,20 @@ def test_fusion_main_job_json(tmp_path):
     for f in ("index.html", "table1.csv", "table1.json", "fig4_filtering.png", "fig5_segments.png",
               "fig6_estimated_force.png", "fig7_fusion_gains.png", "fig13_fused_vs_measured.png"):
         assert (tmp_path / "rep" / f).is_file()
+
+
+def test_fuse_on_an_lsl_xdf_file(recording, tmp_path):
+    from ewrehab.io.xdf_write import XdfStream, write_xdf
+
+    _, frame = recording
+    ts = 1000.0 + frame["time_s"].to_numpy()
+    emg = XdfStream("sEMG", "EMG", ["biceps"], frame[["biceps_v"]].to_numpy(), ts, 1000.0, channel_units=["V"])
+    force = XdfStream("Handle", "Force", ["force"], frame[["force_n"]].to_numpy(), ts, 1000.0, channel_units=["N"])
+    p = tmp_path / "session.xdf"
+    write_xdf(p, [emg, force])
+    model = tmp_path / "m.json"
+    r = runner.invoke(app, ["calibrate", str(p), "--emg", "biceps", "--force", "force", "--out", str(model)])
+    assert r.exit_code == 0, r.output
+    r = runner.invoke(app, ["fuse", str(p), "--model", str(model), "--out", str(tmp_path / "f.csv"), "--json"])
+    assert r.exit_code == 0, r.output
+    assert json.loads(r.output)["cycles"] == 12

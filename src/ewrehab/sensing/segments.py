@@ -270,7 +270,8 @@ class ActiveSegmentDetector:
         self._check_fitted()
         a = segment_tick(self.params_, self.ma_buf, self.ma_state, self.state, float(np.asarray(x).reshape(-1)[0]))
         if self.state[S_DONE] > 0.5:
-            self.segments.append((self.state[S_DONE_START] / self.fs_hz, self.state[S_DONE_END] / self.fs_hz))
+            st = self.state
+            self.segments.append((float(st[S_DONE_START] / self.fs_hz), float(st[S_DONE_END] / self.fs_hz)))
         return bool(a > 0.5)
 
     def process_block(self, x: np.ndarray) -> np.ndarray:
@@ -281,20 +282,21 @@ class ActiveSegmentDetector:
         s0 = np.empty(len(x1))
         s1 = np.empty(len(x1))
         k = segment_block(self.params_, self.ma_buf, self.ma_state, self.state, x1, active, s0, s1)
-        self.segments.extend((a / self.fs_hz, b / self.fs_hz) for a, b in zip(s0[:k], s1[:k]))
+        self.segments.extend((float(a / self.fs_hz), float(b / self.fs_hz)) for a, b in zip(s0[:k], s1[:k]))
         return active
 
     def finish(self) -> list[tuple[float, float]]:
-        """End of recording: close an open segment (at its pending offset or the last sample), return all segments, reset."""
+        """End of recording: close an open segment (at its pending offset, else the last sample),
+        return all segments and reset the stream (the fit is kept)."""
         self._check_fitted()
         st = self.state
         segs = list(self.segments)
         if st[S_PENDING] > 0.5:
-            segs.append((st[S_PEND_START] / self.fs_hz, st[S_PEND_END] / self.fs_hz))
+            segs.append((float(st[S_PEND_START] / self.fs_hz), float(st[S_PEND_END] / self.fs_hz)))
         if st[S_MODE] > 0.5:
             end = st[S_CAND] if st[S_RUN] > 0 else st[S_N]
             if end > st[S_START] and end - st[S_START] >= self.min_n:
-                segs.append((st[S_START] / self.fs_hz, end / self.fs_hz))
+                segs.append((float(st[S_START] / self.fs_hz), float(end / self.fs_hz)))
         self.reset()
         return segs
 

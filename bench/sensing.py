@@ -246,10 +246,11 @@ class Recorder:
         self.rows = np.empty((n, 2 * k + 3))
 
     def step(self, j: int, r) -> None:
+        """``r`` is IntentionChain.step's output vector: [filtered, rms, active (k), f_emg, f_meas, fused, intent]."""
         k = self.k
-        self.rows[j, :k] = r.emg_filtered[0]
-        self.rows[j, k:2 * k] = r.rms[0]
-        self.rows[j, 2 * k:] = r.f_measured[0, 0], r.fused[0, 0], r.intent[0, 0]
+        self.rows[j, :k] = r[:k]
+        self.rows[j, k:2 * k] = r[k:2 * k]
+        self.rows[j, 2 * k:] = r[3 * k + 1], r[3 * k + 2], r[3 * k + 3]
 
     def naive(self, j: int, r) -> None:
         y, rms, fm, fu, it = r

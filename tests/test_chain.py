@@ -65,9 +65,10 @@ def test_step_equals_random_blocks(rec):
         k = 1 if rng.random() < 0.3 else int(rng.integers(2, 300))
         if k == 1:
             o = b.step(rec.emg[i], f_sensor=rec.force_sensor[i], q=rec.q[i])
+            fused.append(o[b.layout["fused"]].reshape(1, -1).copy())
         else:
             o = b.process_block(rec.emg[i:i + k], f_sensor=rec.force_sensor[i:i + k], q=rec.q[i:i + k])
-        fused.append(o.fused)
+            fused.append(o.fused)
         i += k
     np.testing.assert_array_equal(np.vstack(fused)[:n], ref.fused)
     assert a.events == b.events and a.segments == b.segments

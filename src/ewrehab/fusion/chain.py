@@ -77,8 +77,10 @@ def chain_tick(sos, zi, rms_buf, rms_st, seg_on, seg_par, seg_buf, seg_mast, seg
     """One sample through the whole chain; all state arrays are updated in place.
 
     ``out`` = [emg_filtered (k), rms (k), active (k), f_emg (m), f_meas (m), fused (m), intent (m)];
-    ``ev`` (m, 3) receives each channel's intention event of this sample.
+    ``ev`` (m, 3) receives each channel's intention event of this sample. Returns flags:
+    bit 0 set if an intention event occurred, bit 1 if an active segment was completed.
     """
+    flags = 0
     k = emg.shape[0]
     m = f_meas_in.shape[0]
     o_rms, o_act, o_fe = k, 2 * k, 3 * k
@@ -87,7 +89,12 @@ def chain_tick(sos, zi, rms_buf, rms_st, seg_on, seg_par, seg_buf, seg_mast, seg
         y = sos_tick(sos, zi[c], emg[c])
         out[c] = y
         out[o_rms + c] = sliding_rms_tick(rms_buf[c], rms_st[c], y)
-        out[o_act + c] = segment_tick(seg_par[c], seg_buf[c], seg_mast[c], seg_st[c], y) if seg_on else 0.0
+        if seg_on:
+            out[o_act + c] = segment_tick(seg_par[c], seg_buf[c], seg_mast[c], seg_st[c], y)
+            if seg_st[c, S_DONE] > 0.5:
+                flags |= 2
+        else:
+            out[o_act + c] = 0.0
     if use_sensor:
         tau = np.empty(3)
         force_torque_tick(ft_par, f_sensor, q, tau)
@@ -114,6 +121,9 @@ def chain_tick(sos, zi, rms_buf, rms_st, seg_on, seg_par, seg_buf, seg_mast, seg
         f_prev[j] = fe
         out[o_fu + j] = fused
         out[o_in + j] = intention_tick(int_st[j], int_par[j], fused, ev[j])
+        if ev[j, 0] != 0.0:
+            flags |= 1
+    return flags
 
 
 @njit(cache=True, nogil=True)
@@ -133,16 +143,17 @@ def chain_block(sos, zi, rms_buf, rms_st, seg_on, seg_par, seg_buf, seg_mast, se
     n_ev = 0
     n_seg = 0
     for i in range(emg.shape[0]):
-        chain_tick(sos, zi, rms_buf, rms_st, seg_on, seg_par, seg_buf, seg_mast, seg_st,
-                   coef, term_emg, term_ch, term_sign, term_floor, ft_par, ch_row, ch_lever,
-                   kf_q, kf_r, kf_st, f_prev, int_par, int_st, ev,
-                   emg[i], f_sensor[i], q[i], f_meas[i], use_sensor, out[i])
-        for j in range(m):
-            if ev[j, 0] != 0.0:
-                events[n_ev, 0] = j
-                events[n_ev, 1], events[n_ev, 2], events[n_ev, 3] = ev[j, 0], ev[j, 1], ev[j, 2]
-                n_ev += 1
-        if seg_on:
+        flags = chain_tick(sos, zi, rms_buf, rms_st, seg_on, seg_par, seg_buf, seg_mast, seg_st,
+                           coef, term_emg, term_ch, term_sign, term_floor, ft_par, ch_row, ch_lever,
+                           kf_q, kf_r, kf_st, f_prev, int_par, int_st, ev,
+                           emg[i], f_sensor[i], q[i], f_meas[i], use_sensor, out[i])
+        if flags & 1:
+            for j in range(m):
+                if ev[j, 0] != 0.0:
+                    events[n_ev, 0] = j
+                    events[n_ev, 1], events[n_ev, 2], events[n_ev, 3] = ev[j, 0], ev[j, 1], ev[j, 2]
+                    n_ev += 1
+        if flags & 2:
             for c in range(k):
                 if seg_st[c, S_DONE] > 0.5:
                     segs[n_seg, 0], segs[n_seg, 1], segs[n_seg, 2] = c, seg_st[c, S_DONE_START], seg_st[c, S_DONE_END]
@@ -258,6 +269,12 @@ class IntentionChain:
         self.int_st = np.vstack([d.state for d in self.detectors])
         self.events: list[list[IntentEvent]] = [[] for _ in range(m)]
         self.segments: list[list[tuple[float, float]]] = [[] for _ in range(k)]
+        # preallocated per-tick buffers for :meth:`step`
+        self._tick_out = np.zeros(3 * k + 4 * m)
+        self._tick_ev = np.zeros((m, 3))
+        self._tick_fm = np.zeros(m)
+        self._tick_zero3 = np.zeros(3)
+        self._tick_args = self._args()
 
     def _args(self):
         return (self.sos, self.zi, self.rms_buf, self.rms_st, self.segmenters is not None, self.seg_par,
@@ -275,7 +292,8 @@ class IntentionChain:
         use_sensor = f_sensor is not None
         if use_sensor:
             fs = np.ascontiguousarray(np.asarray(f_sensor, dtype=np.float64).reshape(n, 3))
-            qq = np.ascontiguousarray(np.broadcast_to(np.asarray(q if q is not None else np.zeros(3), dtype=np.float64), (n, 3)))
+            qq = np.empty((n, 3))
+            qq[:] = np.zeros(3) if q is None else np.asarray(q, dtype=np.float64)
             fm = np.zeros((n, m))
         elif f_measured is not None:
             fm = np.ascontiguousarray(np.asarray(f_measured, dtype=np.float64).reshape(n, m))
@@ -302,9 +320,44 @@ class IntentionChain:
                            out[:, o + 3 * m:].astype(np.int64), new)
 
     def step(self, emg: np.ndarray, f_measured: np.ndarray | None = None,
-             f_sensor: np.ndarray | None = None, q: np.ndarray | None = None) -> ChainOutput:
-        """One tick (the same kernel as :meth:`process_block` on a block of one)."""
-        return self.process_block(np.asarray(emg).reshape(1, -1),
-                                  None if f_measured is None else np.asarray(f_measured).reshape(1, -1),
-                                  None if f_sensor is None else np.asarray(f_sensor).reshape(1, 3),
-                                  None if q is None else np.asarray(q).reshape(1, 3))
+             f_sensor: np.ndarray | None = None, q: np.ndarray | None = None) -> np.ndarray:
+        """One tick through :func:`chain_tick` (the kernel :meth:`process_block` loops).
+
+        Returns the chain's output vector, laid out as :attr:`layout` describes; it is a buffer
+        reused by the next call, so copy what you keep. Events and segments are collected as
+        in :meth:`process_block`.
+        """
+        use_sensor = f_sensor is not None
+        if use_sensor:
+            fs = np.asarray(f_sensor, dtype=np.float64)
+            qq = self._tick_zero3 if q is None else np.asarray(q, dtype=np.float64)
+            fm = self._tick_fm
+        elif f_measured is not None:
+            fs = qq = self._tick_zero3
+            fm = np.asarray(f_measured, dtype=np.float64).reshape(self.n_fused)
+        else:
+            raise UserInputError("give either the measured force or the force-sensor reading")
+        ev = self._tick_ev
+        flags = chain_tick(*self._tick_args, ev, np.asarray(emg, dtype=np.float64).reshape(self.n_emg),
+                           fs.reshape(3), qq.reshape(3), fm, use_sensor, self._tick_out)
+        if flags:
+            fs_hz = self.config.fs_hz
+            if flags & 1:
+                for j in range(self.n_fused):
+                    if ev[j, 0] != 0.0:
+                        self.events[j].append(IntentEvent("start" if ev[j, 0] > 0 else "stop", int(ev[j, 1]),
+                                                          ev[j, 2] / fs_hz))
+            if flags & 2:
+                for c in range(self.n_emg):
+                    if self.seg_st[c, S_DONE] > 0.5:
+                        self.segments[c].append((self.seg_st[c, S_DONE_START] / fs_hz, self.seg_st[c, S_DONE_END] / fs_hz))
+        return self._tick_out
+
+    @property
+    def layout(self) -> dict[str, slice]:
+        """Slices of :meth:`step`'s output vector: sEMG in V, forces in N, intent in {-1, 0, 1}."""
+        k, m = self.n_emg, self.n_fused
+        o = 3 * k
+        return {"emg_filtered": slice(0, k), "rms": slice(k, 2 * k), "active": slice(2 * k, o),
+                "f_emg": slice(o, o + m), "f_measured": slice(o + m, o + 2 * m),
+                "fused": slice(o + 2 * m, o + 3 * m), "intent": slice(o + 3 * m, o + 4 * m)}

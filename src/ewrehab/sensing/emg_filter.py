@@ -62,9 +62,10 @@ def sos_tick(sos: np.ndarray, zi: np.ndarray, x: float) -> float:
 @njit(cache=True, nogil=True)
 def sos_block(sos: np.ndarray, zi: np.ndarray, x: np.ndarray, out: np.ndarray) -> None:
     """Filter a block of shape (n, channels); ``zi`` has shape (channels, sections, 2)."""
-    for i in range(x.shape[0]):
-        for c in range(x.shape[1]):
-            out[i, c] = sos_tick(sos, zi[c], x[i, c])
+    for c in range(x.shape[1]):  # channel outermost: one state row stays in registers
+        z = zi[c]
+        for i in range(x.shape[0]):
+            out[i, c] = sos_tick(sos, z, x[i, c])
 
 
 class EmgFilter:

@@ -256,3 +256,23 @@ def test_kineticstoolkit_biceps_at_1926_hz():
     assert len(segs) >= 1
     assert 0.05 < segs[0][0] < 0.15
     assert 2.5 < segs[-1][1] < 2.7
+
+
+def test_offset_relative_to_peak_ends_segments_over_a_tonic_floor():
+    """Between repeated bursts the muscle keeps a tonic level between the rest offset and onset
+    thresholds; the peak-relative offset (a second offset threshold) still separates the bursts."""
+    fs = 1000.0
+    rng = np.random.default_rng(7)
+    rest = rng.normal(0, 3e-6, 3000)
+    amp = np.full(6000, 5.25e-6)  # tonic floor: ~6 frame SDs from either threshold below
+    for k in range(4):
+        amp[300 + 1500 * k: 1000 + 1500 * k] = 300e-6
+    x = np.concatenate([rest, rng.normal(0, 1.0, 6000) * amp])
+    plain = extract_segments(x, fs, rest=(0.0, 2.9), k_on=20.0)
+    rel = extract_segments(x, fs, rest=(0.0, 2.9), k_on=20.0, off_peak_fraction=0.1)
+    assert len(plain) == 1
+    assert len(rel) == 4
+    for k, (a, b) in enumerate(rel):
+        assert abs(a - (3.3 + 1.5 * k)) < 0.06 and abs(b - (4.0 + 1.5 * k)) < 0.08
+    with pytest.raises(UserInputError):
+        ActiveSegmentDetector(fs, off_peak_fraction=1.0)

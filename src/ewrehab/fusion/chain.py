@@ -46,6 +46,8 @@ class ChainConfig(BaseModel):
     rms_window_ms: float = Field(100.0, gt=0.0, description="Eq 16 RMS window")
     segment_window_ms: float = Field(100.0, gt=0.0, description="Eq 15 W_Time")
     segment_step_ms: float = Field(50.0, gt=0.0, description="Eq 15 W_Trans")
+    segment_off_peak_fraction: float = Field(
+        0.1, ge=0.0, lt=1.0, description="a segment also ends below this fraction of its peak envelope")
     gain: float = Field(0.4, gt=0.0, le=1.0, description="Kalman gain per fusion period")
     fusion_period_ms: float = Field(50.0, gt=0.0, description="period over which `gain` applies")
     threshold_n: float = Field(2.0, gt=0.0, description="intention threshold, force units")
@@ -246,7 +248,9 @@ class IntentionChain:
                               low_hz=c.band_low_hz, high_hz=c.band_high_hz, order=c.filter_order, notch_hz=c.notch_hz)
             skip = min(len(filt) // 4, int(0.2 * c.fs_hz))  # drop the filter's start-up transient
             self.segmenters = [
-                ActiveSegmentDetector(c.fs_hz, c.segment_window_ms, c.segment_step_ms, **self.segment_params).fit(filt[skip:, e])
+                ActiveSegmentDetector(c.fs_hz, c.segment_window_ms, c.segment_step_ms,
+                                      **({"off_peak_fraction": c.segment_off_peak_fraction} | self.segment_params)
+                                      ).fit(filt[skip:, e])
                 for e in range(self.n_emg)
             ]
             self.seg_par = np.vstack([s.params_ for s in self.segmenters])

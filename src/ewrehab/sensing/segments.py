@@ -36,7 +36,8 @@ P_ON_FRAMES = 4  # consecutive frames to confirm an onset
 P_OFF_FRAMES = 5  # consecutive frames to confirm an offset
 P_MIN_N = 6  # minimum segment duration, samples
 P_GAP_N = 7  # merge gap, samples (0: never merge)
-SEG_PARAM_SIZE = 8
+P_PEAK_FRAC = 8  # offset also when the mean falls below this fraction of the segment's peak (0: off)
+SEG_PARAM_SIZE = 9
 
 # Layout of the detector's state vector (float64; sample indices counted from reset).
 S_N = 0  # index of the next sample
@@ -52,7 +53,8 @@ S_DONE = 9  # 1.0 if a segment was finalised at the sample just processed
 S_DONE_START = 10
 S_DONE_END = 11
 S_LAST = 12  # last sample whose sliding mean was on the current side (rest: < on, segment: >= off)
-SEG_STATE_SIZE = 13
+S_PEAK = 13  # largest sliding mean since the current segment's onset was confirmed
+SEG_STATE_SIZE = 14
 
 MIN_REST_FRAMES = 8
 
@@ -86,10 +88,17 @@ def segment_tick(params: np.ndarray, ma_buf: np.ndarray, ma_state: np.ndarray, s
     state[S_N] = n + 1.0
     state[S_DONE] = 0.0
     v = moving_average_tick(int(params[P_STEP]), ma_buf, ma_state, x)
+    off_thr = params[P_OFF_THR]
+    if state[S_MODE] > 0.5:
+        if v > state[S_PEAK]:
+            state[S_PEAK] = v
+        rel = params[P_PEAK_FRAC] * state[S_PEAK]
+        if rel > off_thr:
+            off_thr = rel
     if state[S_MODE] < 0.5:
         if v < params[P_ON_THR]:
             state[S_LAST] = n
-    elif v >= params[P_OFF_THR]:
+    elif v >= off_thr:
         state[S_LAST] = n
     if ma_state[MA_FRAME] < 0.5:
         return state[S_ACTIVE]
@@ -104,6 +113,7 @@ def segment_tick(params: np.ndarray, ma_buf: np.ndarray, ma_state: np.ndarray, s
                 state[S_MODE] = 1.0
                 state[S_RUN] = 0.0
                 state[S_LAST] = n
+                state[S_PEAK] = v
                 state[S_START] = state[S_CAND]
                 if state[S_PENDING] > 0.5:
                     state[S_PENDING] = 0.0
@@ -119,7 +129,7 @@ def segment_tick(params: np.ndarray, ma_buf: np.ndarray, ma_state: np.ndarray, s
                 state[S_PENDING] = 0.0
                 _finalise(state, state[S_PEND_START], state[S_PEND_END])
     else:
-        if v < params[P_OFF_THR]:
+        if v < off_thr:
             if state[S_RUN] == 0.0:
                 # oldest sample of the first window whose mean fell below the offset threshold
                 state[S_CAND] = state[S_LAST] + 1.0 - w1
@@ -197,8 +207,10 @@ class ActiveSegmentDetector:
         offset_frames: int = 2,
         min_duration_ms: float = 100.0,
         merge_gap_ms: float = 0.0,
+        off_peak_fraction: float = 0.0,
     ) -> None:
         self.fs_hz = fs_hz
+        self.off_peak_fraction = off_peak_fraction
         self.window_ms = window_ms
         self.step_ms = step_ms
         self.k_on = k_on
@@ -221,6 +233,8 @@ class ActiveSegmentDetector:
             )
         self.min_n = max(1, int(np.floor(min_duration_ms * fs_hz / 1000.0 + 0.5)))
         self.gap_n = int(np.floor(merge_gap_ms * fs_hz / 1000.0 + 0.5))
+        if not 0.0 <= off_peak_fraction < 1.0:
+            raise UserInputError(f"off_peak_fraction must be in [0, 1), got {off_peak_fraction}")
         self.reset()
 
     def fit(self, rest_emg: np.ndarray) -> ActiveSegmentDetector:
@@ -251,6 +265,7 @@ class ActiveSegmentDetector:
                 self.offset_frames,
                 self.min_n,
                 self.gap_n,
+                self.off_peak_fraction,
             ],
             dtype=np.float64,
         )

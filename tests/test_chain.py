@@ -81,3 +81,15 @@ def test_measured_force_mode_and_unit_gain():
     chain = IntentionChain(ChainConfig(gain=1.0), [FusedChannel("f", [(0, _model())])], n_emg=1)
     out = chain.process_block(emg, f_measured=force.reshape(-1, 1))
     np.testing.assert_array_equal(out.fused[:, 0], force)
+
+
+def test_channel_without_semg_passes_the_measurement_and_reports_levers(rec):
+    cfg = ChainConfig(gain=0.4)
+    chans = [FusedChannel("elbow", [(0, _model())]), FusedChannel("wrist", [], torque_row=1, lever_m=0.075)]
+    chain = IntentionChain(cfg, chans, geometry=rec.geometry)
+    out = chain.process_block(rec.emg[:2000], f_sensor=rec.force_sensor[:2000], q=rec.q[:2000])
+    np.testing.assert_array_equal(out.fused[:, 1], out.f_measured[:, 1])
+    assert np.all(out.lever[:, 1] == 0.075)
+    lever = np.array([elbow_lever_m(q, rec.geometry) for q in rec.q[:2000]])
+    np.testing.assert_allclose(out.lever[:, 0], lever, rtol=1e-12)
+    assert not np.array_equal(out.fused[:, 0], out.f_measured[:, 0])

@@ -62,6 +62,8 @@ class FusedChannel:
     ``terms`` pairs an sEMG channel index with a fitted force model; the model's ``direction``
     signs its contribution. ``torque_row`` picks elbow (0), wrist (1) or radioulnar (2);
     ``lever_m`` divides that torque into a handle force, 0 meaning the pose-dependent elbow lever.
+    ``gain`` overrides the chain's Kalman gain for this channel; a channel with no sEMG terms
+    defaults to 1 (nothing to fuse: the measurement passes unchanged).
     """
 
     name: str
@@ -69,6 +71,7 @@ class FusedChannel:
     torque_row: int = 0
     lever_m: float = 0.0
     bidirectional: bool = False
+    gain: float | None = None
 
 
 @njit(cache=True, nogil=True)
@@ -78,7 +81,8 @@ def chain_tick(sos, zi, rms_buf, rms_st, seg_on, seg_par, seg_buf, seg_mast, seg
                emg, f_sensor, q, f_meas_in, use_sensor, out):
     """One sample through the whole chain; all state arrays are updated in place.
 
-    ``out`` = [emg_filtered (k), rms (k), active (k), f_emg (m), f_meas (m), fused (m), intent (m)];
+    ``out`` = [emg_filtered (k), rms (k), active (k), f_emg (m), f_meas (m), fused (m), intent (m),
+    lever (m, m)];
     ``ev`` (m, 3) receives each channel's intention event of this sample. Returns flags:
     bit 0 set if an intention event occurred, bit 1 if an active segment was completed.
     """
@@ -86,7 +90,7 @@ def chain_tick(sos, zi, rms_buf, rms_st, seg_on, seg_par, seg_buf, seg_mast, seg
     k = emg.shape[0]
     m = f_meas_in.shape[0]
     o_rms, o_act, o_fe = k, 2 * k, 3 * k
-    o_fm, o_fu, o_in = o_fe + m, o_fe + 2 * m, o_fe + 3 * m
+    o_fm, o_fu, o_in, o_lv = o_fe + m, o_fe + 2 * m, o_fe + 3 * m, o_fe + 4 * m
     for c in range(k):
         y = sos_tick(sos, zi[c], emg[c])
         out[c] = y
@@ -97,8 +101,8 @@ def chain_tick(sos, zi, rms_buf, rms_st, seg_on, seg_par, seg_buf, seg_mast, seg
                 flags |= 2
         else:
             out[o_act + c] = 0.0
+    tau = np.zeros(3)
     if use_sensor:
-        tau = np.empty(3)
         force_torque_tick(ft_par, f_sensor, q, tau)
     for j in range(m):
         out[o_fe + j] = 0.0
@@ -106,20 +110,18 @@ def chain_tick(sos, zi, rms_buf, rms_st, seg_on, seg_par, seg_buf, seg_mast, seg
         j = term_ch[t]
         out[o_fe + j] += term_sign[t] * quadratic_tick(coef[t], out[o_rms + term_emg[t]], term_floor[t])
     for j in range(m):
-        if use_sensor:
-            lever = ch_lever[j]
-            if lever <= 0.0:
-                T = np.empty((3, 3))
-                RS = np.empty((3, 3))
-                opp = np.empty(3)
-                pose_into(ft_par, q, T, RS, opp)
-                lever = math.hypot(opp[1], opp[2])
-            fm = tau[ch_row[j]] / lever
-        else:
-            fm = f_meas_in[j]
+        lever = ch_lever[j]
+        if lever <= 0.0:
+            T = np.empty((3, 3))
+            RS = np.empty((3, 3))
+            opp = np.empty(3)
+            pose_into(ft_par, q, T, RS, opp)
+            lever = math.hypot(opp[1], opp[2])
+        out[o_lv + j] = lever
+        fm = tau[ch_row[j]] / lever if use_sensor else f_meas_in[j]
         out[o_fm + j] = fm
         fe = out[o_fe + j]
-        fused = kalman_tick(kf_st[j], kf_q, kf_r, fe - f_prev[j], fm)
+        fused = kalman_tick(kf_st[j], kf_q[j], kf_r[j], fe - f_prev[j], fm)
         f_prev[j] = fe
         out[o_fu + j] = fused
         out[o_in + j] = intention_tick(int_st[j], int_par[j], fused, ev[j])
@@ -166,7 +168,8 @@ def chain_block(sos, zi, rms_buf, rms_st, seg_on, seg_par, seg_buf, seg_mast, se
 
 @dataclass
 class ChainOutput:
-    """Per-sample outputs of a block: sEMG in V, forces in N, intent in {-1, 0, +1}."""
+    """Per-sample outputs of a block: sEMG in V, forces in N, intent in {-1, 0, +1}, and the
+    lever (m) that turns each channel's handle force into its joint torque."""
 
     emg_filtered: np.ndarray
     rms: np.ndarray
@@ -175,12 +178,13 @@ class ChainOutput:
     f_measured: np.ndarray
     fused: np.ndarray
     intent: np.ndarray
+    lever: np.ndarray
     events: list[list[IntentEvent]] = field(default_factory=list)
 
     @classmethod
     def concat(cls, parts: list["ChainOutput"]) -> "ChainOutput":
         """Join consecutive blocks."""
-        names = ["emg_filtered", "rms", "active", "f_emg", "f_measured", "fused", "intent"]
+        names = ["emg_filtered", "rms", "active", "f_emg", "f_measured", "fused", "intent", "lever"]
         arrays = {n: np.concatenate([getattr(p, n) for p in parts]) for n in names}
         m = parts[0].fused.shape[1]
         events = [[e for p in parts for e in p.events[j]] for j in range(m)]
@@ -223,7 +227,10 @@ class IntentionChain:
         self.term_floor = np.array([m.floor_n for _, _, m in terms])
         self.ch_row = np.array([ch.torque_row for ch in channels], dtype=np.int64)
         self.ch_lever = np.array([ch.lever_m for ch in channels], dtype=np.float64)
-        self.kalman = KalmanFusion(c.fs_hz, c.gain, c.fusion_period_ms, n_channels=len(channels))
+        gains = [ch.gain if ch.gain is not None else (c.gain if ch.terms else 1.0) for ch in channels]
+        self.kalmans = [KalmanFusion(c.fs_hz, g, c.fusion_period_ms) for g in gains]
+        self.kf_q = np.array([kf.q for kf in self.kalmans])
+        self.kf_r = np.array([kf.r for kf in self.kalmans])
         self.detectors = [IntentionDetector(c.fs_hz, c.threshold_n, c.hysteresis_n, c.min_duration_ms,
                                             ch.bidirectional) for ch in channels]
         self.int_par = np.vstack([d.params for d in self.detectors])
@@ -267,14 +274,17 @@ class IntentionChain:
         self.seg_buf = np.vstack([p[0] for p in parts])
         self.seg_mast = np.vstack([p[1] for p in parts])
         self.seg_st = np.vstack([p[2] for p in parts])
-        self.kalman.reset(x0=f0, f_emg0=0.0)
+        self.kf_st = np.zeros((m, 3))
+        self.kf_st[:, 0] = f0
+        self.kf_st[:, 1] = [kf.steady_prior_variance - kf.q for kf in self.kalmans]
+        self.f_prev = np.zeros(m)
         for d in self.detectors:
             d.reset()
         self.int_st = np.vstack([d.state for d in self.detectors])
         self.events: list[list[IntentEvent]] = [[] for _ in range(m)]
         self.segments: list[list[tuple[float, float]]] = [[] for _ in range(k)]
         # preallocated per-tick buffers for :meth:`step`
-        self._tick_out = np.zeros(3 * k + 4 * m)
+        self._tick_out = np.zeros(3 * k + 5 * m)
         self._tick_ev = np.zeros((m, 3))
         self._tick_fm = np.zeros(m)
         self._tick_zero3 = np.zeros(3)
@@ -284,7 +294,7 @@ class IntentionChain:
         return (self.sos, self.zi, self.rms_buf, self.rms_st, self.segmenters is not None, self.seg_par,
                 self.seg_buf, self.seg_mast, self.seg_st, self.coef, self.term_emg, self.term_ch,
                 self.term_sign, self.term_floor, self.ft_par, self.ch_row, self.ch_lever,
-                self.kalman.q, self.kalman.r, self.kalman.state, self.kalman.f_emg_prev,
+                self.kf_q, self.kf_r, self.kf_st, self.f_prev,
                 self.int_par, self.int_st)
 
     def process_block(self, emg: np.ndarray, f_measured: np.ndarray | None = None,
@@ -305,7 +315,7 @@ class IntentionChain:
             qq = fs
         else:
             raise UserInputError("give either the measured force or the force-sensor reading")
-        out = np.empty((n, 3 * k + 4 * m))
+        out = np.empty((n, 3 * k + 5 * m))
         rows = np.empty((n * m, 4))
         segs = np.empty((n * k if self.segmenters is not None else 0, 3))
         counts = np.zeros(2, dtype=np.int64)
@@ -321,7 +331,7 @@ class IntentionChain:
         o = 3 * k
         return ChainOutput(out[:, :k], out[:, k:2 * k], out[:, 2 * k:o] > 0.5, out[:, o:o + m],
                            out[:, o + m:o + 2 * m], out[:, o + 2 * m:o + 3 * m],
-                           out[:, o + 3 * m:].astype(np.int64), new)
+                           out[:, o + 3 * m:o + 4 * m].astype(np.int64), out[:, o + 4 * m:], new)
 
     def step(self, emg: np.ndarray, f_measured: np.ndarray | None = None,
              f_sensor: np.ndarray | None = None, q: np.ndarray | None = None) -> np.ndarray:
@@ -359,9 +369,10 @@ class IntentionChain:
 
     @property
     def layout(self) -> dict[str, slice]:
-        """Slices of :meth:`step`'s output vector: sEMG in V, forces in N, intent in {-1, 0, 1}."""
+        """Slices of :meth:`step`'s output vector: sEMG in V, forces in N, intent in {-1, 0, 1}, lever in m."""
         k, m = self.n_emg, self.n_fused
         o = 3 * k
         return {"emg_filtered": slice(0, k), "rms": slice(k, 2 * k), "active": slice(2 * k, o),
                 "f_emg": slice(o, o + m), "f_measured": slice(o + m, o + 2 * m),
-                "fused": slice(o + 2 * m, o + 3 * m), "intent": slice(o + 3 * m, o + 4 * m)}
+                "fused": slice(o + 2 * m, o + 3 * m), "intent": slice(o + 3 * m, o + 4 * m),
+                "lever": slice(o + 4 * m, o + 5 * m)}

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import math
 
 import numpy as np
@@ -384,3 +385,224 @@ def test_other_sampling_rate_keeps_the_emd_in_seconds():
     d = 120  # 60 ms at 2 kHz
     expected = vs.params.max_torque_nm[0] * r.activation[:-d, 0] ** vs.params.force_exponent[0]
     assert np.allclose(r.tau_muscle[d:, 0], expected, rtol=1e-12, atol=0)
+
+
+# --- active training, closed loop (compliance-control experiment, paper section 4.2) -----------
+
+JOINT_INDEX = {"elbow": 0, "wrist": 1, "radioulnar": 2}
+MUSCLE_FOR = {"elbow": (0, 3), "wrist": (4, 5), "radioulnar": (2, 1)}  # (+1 muscle, -1 muscle)
+# sha256 of the recordings below, computed before the six-muscle / closed-loop extension.
+FROZEN = {
+    (0, "elbow_pulse"): (19539, "79300e683fcedfb639e6d741d3b2ae361104c74d2c2866f3fd1d1d5d8f9956b0", -0.007867401050050047, -145816.98, 51672.20939668025),
+    (4, "radioulnar_alternating"): (19289, "cbc0656d4ff57f2db0a43dd6641b5b485860a211c6ca63d927ac7a3a12dd3339", 0.02447424795260434, 139440.22, 515.6403325680767),
+}  # fmt: skip
+
+
+def _training(joint: str, seed: int = 0, params: SubjectParams | None = None, **proto) -> VirtualSubject:
+    return VirtualSubject(seed=seed, params=params, protocol=ProtocolConfig(mode="active_training", joint=joint, **proto))
+
+
+@pytest.mark.parametrize(("seed", "mode"), list(FROZEN))
+def test_open_loop_modes_are_bit_identical_to_before_the_extension(seed, mode):
+    r = VirtualSubject(seed=seed, protocol=ProtocolConfig(mode=mode)).simulate(n_cycles=12)
+    n, digest, emg0_sum, fsens_sum, tau_sum = FROZEN[seed, mode]
+    assert len(r.t) == n
+    assert float(r.emg[:, 0].sum()) == pytest.approx(emg0_sum, rel=1e-9)
+    assert float(r.force_sensor.sum()) == pytest.approx(fsens_sum, rel=1e-9)
+    assert float(r.tau_muscle.sum()) == pytest.approx(tau_sum, rel=1e-9)
+    h = hashlib.sha256()
+    for name in ("emg", "force_sensor", "q", "tau_muscle", "handle_force", "force_true", "drive", "activation", "fatigue"):
+        h.update(np.ascontiguousarray(getattr(r, name), dtype=np.float64).tobytes())
+    h.update(repr(r.cycles).encode())
+    assert h.hexdigest() == digest
+
+
+@pytest.mark.parametrize("joint", ["elbow", "wrist", "radioulnar"])
+def test_active_training_alternates_signed_pulses_of_the_configured_amplitude(joint):
+    amp = ProtocolConfig().training_torque_nm[JOINT_INDEX[joint]]
+    params = SubjectParams.draw(2, force_scale=1.0)
+    r = _training(joint, 2, params, amplitude_jitter=0.0).simulate(n_cycles=10, closed_loop=True)
+    J = JOINT_INDEX[joint]
+    others = [k for k in range(3) if k != J]
+    tmax = params.max_torque_nm + params.torque_only_max_torque_nm
+    expo = params.force_exponent + params.torque_only_force_exponent
+    assert [d for _, _, d in r.cycles] == [1, -1] * 5
+    for onset, offset, d in r.cycles:
+        m = (r.t >= onset) & (r.t < offset + 0.15)
+        it, tau = r.intended_torque[m], r.tau_muscle[m]
+        assert (d * it[:, J]).min() == 0.0  # never against the pulse's direction
+        assert (d * it[:, J]).max() == pytest.approx(amp, rel=1e-12)  # the hold is the target
+        assert np.all(it[:, others] == 0.0)
+        # the net torque in the hold: the target less the antagonist's co-contraction
+        prim, anta = MUSCLE_FOR[joint] if d > 0 else MUSCLE_FOR[joint][::-1]
+        u = (amp / tmax[prim]) ** (1.0 / expo[prim])
+        net = amp - tmax[anta] * (params.coactivation * u) ** expo[anta]
+        assert tau[np.argmax(np.abs(tau[:, J])), J] == pytest.approx(d * net, rel=1e-6)
+        assert net > 0.9 * amp
+        assert np.abs(tau[:, others]).max() < 0.15 * amp  # co-activation only
+        assert np.all(r.intent_direction[(r.t >= onset) & (r.t < offset)] == d)
+    # nothing intended outside pulses, and between blocks a rest without drive
+    between = r.intent_direction == 0
+    assert np.all(r.intended_torque[between] == 0.0) and np.all(r.drive[between] == 0.0)
+    # without co-activation the other joints carry exactly no torque
+    quiet = _training(joint, 2, SubjectParams.draw(2, coactivation=0.0)).simulate(n_cycles=4, closed_loop=True)
+    assert np.all(quiet.tau_muscle[:, others] == 0.0)
+    assert np.abs(quiet.tau_muscle[:, J]).max() > 0.5 * amp
+
+
+def test_active_training_schedule_rests_after_each_block_and_jitters_per_cycle():
+    r = _training("elbow", 5, cycles_per_block=4, rest_s=3.0).simulate(n_cycles=12, closed_loop=True)
+    onsets = np.array([c[0] for c in r.cycles])
+    offsets = np.array([c[1] for c in r.cycles])
+    gaps = onsets[1:] - offsets[:-1]
+    assert np.all(gaps[[3, 7]] >= 3.0) and np.all(np.delete(gaps, [3, 7]) < 0.6)
+    assert [d for _, _, d in r.cycles] == [1, -1] * 6  # alternation runs on across rests
+    pair = onsets[2:4] - onsets[0:2]
+    assert np.all((pair > 1.6) & (pair < 2.4))  # a flexion/extension pair takes about 2 s
+    peaks = [np.abs(r.intended_torque[(r.t >= a) & (r.t < b), 0]).max() for a, b, _ in r.cycles]
+    assert len(set(peaks)) == len(peaks)
+    amp = ProtocolConfig().training_torque_nm[0] * SubjectParams.draw(5).force_scale
+    assert np.mean(peaks) == pytest.approx(amp, rel=0.1)
+    assert np.all(np.abs(np.array(peaks) / amp - 1.0) <= 0.3 + 1e-12)
+
+
+def test_drive_rule_and_six_muscle_outputs_in_active_training():
+    vs = _training("wrist", 1)
+    r = vs.simulate(n_cycles=4, closed_loop=True)
+    n = len(r.t)
+    assert r.muscles == ("biceps", "pronator_teres", "supinator", "triceps", "wrist_abductors", "wrist_adductors")
+    assert r.emg_channels == EMG_CHANNELS
+    assert r.emg.shape == r.tau_muscle.shape == r.intended_torque.shape == r.fatigue.shape == (n, 3)
+    assert r.drive.shape == r.activation.shape == (n, 6) and r.intent_direction.shape == (n,)
+    c = vs.params.coactivation
+    for onset, offset, d in r.cycles:
+        m = (r.t >= onset) & (r.t < offset)
+        prim = 4 if d > 0 else 5
+        rest = [j for j in range(6) if j != prim]
+        assert np.array_equal(r.drive[m][:, rest], c * r.drive[m][:, [prim] * 5])
+        assert r.activation[m, prim].max() > 10 * r.activation[m][:, rest].max()
+    # the activation dynamics of the torque-only muscles are the documented Thelen form too
+    P = vs.params
+    u, a = r.drive[:, 3:], r.activation[:, 3:]
+    prev = np.vstack([np.zeros((1, 3)), a[:-1]])
+    tau = np.where(u > prev, P.tau_act_s * (0.5 + 1.5 * prev), P.tau_deact_s / (0.5 + 1.5 * prev))
+    assert np.allclose(a, prev + (u - prev) * (1.0 - np.exp(-1e-3 / tau)), rtol=0, atol=1e-12)
+    # wrist torque = abductors - adductors through the force curves, EMD later
+    d = round(P.emd_s * FS)
+    tmax, p = P.torque_only_max_torque_nm, P.torque_only_force_exponent
+    wrist = tmax[1] * r.activation[:-d, 4] ** p[1] - tmax[2] * r.activation[:-d, 5] ** p[2]
+    assert np.allclose(r.tau_muscle[d:, 1], wrist, rtol=1e-12, atol=1e-15)
+
+
+def test_semg_channels_follow_their_muscles_in_active_training():
+    params = SubjectParams.draw(3, **QUIET)
+
+    def hold_rms(r, direction):
+        m = np.zeros(len(r.t), bool)
+        for onset, offset, d in r.cycles:
+            if d == direction:
+                m |= (r.t >= onset + 0.25 * (offset - onset)) & (r.t < offset - 0.25 * (offset - onset))
+        return np.sqrt(np.mean(r.emg[m] ** 2, axis=0))
+
+    elbow = _training("elbow", 3, params).simulate(n_cycles=10, closed_loop=True)
+    flex, ext = hold_rms(elbow, 1), hold_rms(elbow, -1)
+    assert flex[0] > 5 * ext[0]  # biceps in flexion; the triceps of extension has no channel
+    assert ext[0] < 4 * params.baseline_noise_v[0]
+    ru = _training("radioulnar", 3, params).simulate(n_cycles=10, closed_loop=True)
+    sup, pro = hold_rms(ru, 1), hold_rms(ru, -1)
+    assert sup[2] > 3 * pro[2] and pro[1] > 3 * sup[1]
+    wrist = _training("wrist", 3, params).simulate(n_cycles=10, closed_loop=True)
+    assert np.all(np.maximum(hold_rms(wrist, 1), hold_rms(wrist, -1)) < 0.25 * np.array([flex[0], pro[1], sup[2]]))
+
+
+def test_closed_loop_is_the_open_loop_subject_without_motion_and_sensor():
+    """Same streams, same muscles: with the drift off the closed-loop elbow_pulse run carries the
+    open-loop sEMG, torques and activations bit for bit; fatigue and the sensor stream unused."""
+    params = SubjectParams.draw(6, drift_rest_v=(0.0, 0.0, 0.0), drift_motion_v_per_rad_s=(0.0, 0.0, 0.0))
+    op = VirtualSubject(seed=6, params=params).simulate(n_cycles=5)
+    cl = VirtualSubject(seed=6, params=params).simulate(n_cycles=5, closed_loop=True)
+    for name in ("t", "emg", "tau_muscle", "fatigue"):
+        assert np.array_equal(getattr(op, name), getattr(cl, name)), name
+    assert np.array_equal(op.drive, cl.drive[:, :3]) and np.array_equal(op.activation, cl.activation[:, :3])
+    assert np.all(cl.activation[:, 3:] == 0.0)  # the torque-only muscles idle in the pulse modes
+    assert cl.cycles == op.cycles
+
+
+def test_closed_loop_step_equals_random_blocks_equals_batch_with_joint_speed():
+    proto = dict(cycles_per_block=3, rest_s=1.0, lead_in_s=0.5)
+    n = 7000
+    qd = 2.0 * np.sin(np.linspace(0.0, 20.0, n))[:, None] * np.array([1.0, 0.3, -0.5])
+    vs = _training("radioulnar", 11, **proto)
+    vs.start(FS, closed_loop=True)
+    batch = vs.process_block(n, qd=qd)
+    vs.start(FS, closed_loop=True)
+    rng = np.random.default_rng(1)
+    parts, done = [], 0
+    while done < n:
+        k = int(min(rng.integers(1, 900), n - done))
+        parts.append(vs.process_block(k, qd=qd[done : done + k]))
+        done += k
+    vs.start(FS, closed_loop=True)
+    steps = [vs.step(qd=qd[i]) for i in range(n)]
+    for name in ("emg", "tau_muscle", "drive", "activation", "fatigue", "intended_torque", "intent_direction"):
+        ref = getattr(batch, name)
+        assert np.array_equal(np.concatenate([getattr(p, name) for p in parts]), ref), name
+        assert np.array_equal(np.array([getattr(s, name) for s in steps]), ref), name
+    assert [c for p in parts for c in p.cycles] == batch.cycles == [c for s in steps for c in s.cycles]
+    assert vs.cycles_until(n / FS) == batch.cycles  # the whole schedule so far, at any time
+    k = len(batch.cycles)
+    assert vs.pulse_end_s(k) == batch.cycles[-1][1]
+    assert np.array_equal(np.array([s.t for s in steps]), batch.t)
+    # a held (3,) velocity is the same as repeating it per sample
+    vs.start(FS, closed_loop=True)
+    held = vs.process_block(500, qd=np.array([1.0, 0.3, -0.5]))
+    vs.start(FS, closed_loop=True)
+    assert np.array_equal(held.emg, vs.process_block(500, qd=np.tile([1.0, 0.3, -0.5], (500, 1))).emg)
+
+
+def test_closed_loop_motion_drift_follows_the_given_joint_speed():
+    params = SubjectParams.draw(3, baseline_noise_v=(0.0, 0.0, 0.0), mains_amplitude_v=(0.0, 0.0, 0.0), emg_peak_rms_v=(0.0, 0.0, 0.0))
+    vs = _training("elbow", 3, params)
+    still = vs.simulate(duration_s=20.0, closed_loop=True).emg
+    vs.start(FS, closed_loop=True)
+    moving = vs.process_block(20000, qd=np.array([2.0, 0.0, 0.0])).emg
+    expected = (np.array(params.drift_rest_v) + 2.0 * np.array(params.drift_motion_v_per_rad_s)) / np.array(params.drift_rest_v)
+    assert np.allclose(moving / still, expected, rtol=1e-9)  # same noise, scaled by rest + k |qd|
+
+
+def test_closed_loop_determinism_and_bad_input():
+    a = _training("wrist", 7).simulate(duration_s=4.0, closed_loop=True)
+    b = _training("wrist", 7).simulate(duration_s=4.0, closed_loop=True)
+    c = _training("wrist", 8).simulate(duration_s=4.0, closed_loop=True)
+    for name in ("emg", "tau_muscle", "activation", "intended_torque"):
+        assert np.array_equal(getattr(a, name), getattr(b, name)), name
+    assert a.cycles == b.cycles and a.cycles != c.cycles
+    assert not np.allclose(a.tau_muscle, c.tau_muscle)
+    ps = [SubjectParams.draw(s) for s in range(5)]
+    assert len({p.torque_only_max_torque_nm for p in ps}) == 5
+    assert all(30 <= p.torque_only_max_torque_nm[0] <= 50 and 8 <= p.torque_only_max_torque_nm[1] <= 14 for p in ps)
+    with pytest.raises(UserInputError):
+        _training("elbow").simulate(duration_s=1.0)  # active training needs the plant
+    with pytest.raises(UserInputError):
+        _training("elbow").start(FS)
+    with pytest.raises(UserInputError):
+        _training("elbow").cycles_until(5.0)  # before start()
+    with pytest.raises(UserInputError):
+        _training("elbow").pulse_end_s(3)
+    vs = VirtualSubject(seed=0)
+    vs.start(FS)
+    with pytest.raises(UserInputError):
+        vs.step(qd=np.zeros(3))  # no qd in open loop
+    vs.start(FS, closed_loop=True)
+    with pytest.raises(UserInputError):
+        vs.pulse_end_s(0)
+    with pytest.raises(UserInputError):
+        vs.process_block(10, qd=np.zeros((9, 3)))
+    with pytest.raises(UserInputError):
+        vs.step(qd=np.array([0.0, np.nan, 0.0]))
+    with pytest.raises(UserInputError):
+        ProtocolConfig(mode="active_training", joint="shoulder")
+    with pytest.raises(UserInputError):
+        ProtocolConfig(mode="active_training", training_torque_nm=(3.0, 0.0, 0.3))
+    with pytest.raises(UserInputError):
+        SubjectParams(torque_only_max_torque_nm=(40.0, -1.0, 9.0))

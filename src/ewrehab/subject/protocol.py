@@ -4,6 +4,9 @@ The default is the paper's pulse-force mode: cycles of about 1 s, each one force
 (smooth rise, hold, release, relaxed gap), a rest after every 10 cycles, the elbow moving
 from -80 deg to -45 deg during each pulse. ``mode="radioulnar_alternating"`` alternates
 supination and pronation pulses instead, so the radioulnar chain can be exercised.
+``mode="active_training"`` (compliance-control experiment, paper section 4.2) alternates
+pulses of intended torque in both directions of one ``joint`` (elbow flexion/extension, wrist
+abduction/adduction, supination/pronation); the robot plant moves the joint (closed loop).
 
 The schedule is drawn block by block (one block = ``cycles_per_block`` cycles followed by a
 rest) from its own random stream with a fixed number of draws per cycle, so a schedule
@@ -23,6 +26,19 @@ from ..errors import UserInputError
 ONSET, RISE_END, HOLD_END, RELEASE_END, PERIOD_END, DRIVE_PEAK, MUSCLE, DIRECTION = range(8)
 N_SCHEDULE_COLS = 8
 DRAWS_PER_CYCLE = 5  # rise, hold, release, gap, amplitude
+JOINTS = ("elbow", "wrist", "radioulnar")
+# The subject's muscles: the three with an sEMG channel, then three torque-only groups. Each
+# pulls one joint (index into JOINTS) in one direction (+1 flexion / abduction (radial
+# deviation) / supination, -1 extension / adduction (ulnar deviation) / pronation).
+MUSCLES = ("biceps", "pronator_teres", "supinator", "triceps", "wrist_abductors", "wrist_adductors")
+MUSCLE_JOINT = (0, 2, 2, 0, 1, 1)
+MUSCLE_SIGN = (1.0, -1.0, 1.0, -1.0, 1.0, -1.0)
+
+
+def muscle_for(joint: str, direction: float) -> int:
+    """The muscle (index into MUSCLES) that pulls ``joint`` in ``direction`` (+1 or -1)."""
+    jj = JOINTS.index(joint)
+    return next(m for m in range(len(MUSCLES)) if MUSCLE_JOINT[m] == jj and MUSCLE_SIGN[m] == direction)
 
 
 class ConfigModel(BaseModel):
@@ -40,9 +56,15 @@ class ConfigModel(BaseModel):
 
 
 class ProtocolConfig(ConfigModel):
-    """What the subject is asked to do. Angles in degrees (edge units), times in s, force in N."""
+    """What the subject is asked to do. Angles in degrees (edge units), times in s, force in N.
 
-    mode: Literal["elbow_pulse", "radioulnar_alternating"] = "elbow_pulse"
+    ``joint`` and ``training_torque_nm`` (elbow, wrist, radioulnar; N m) are used by
+    ``mode="active_training"`` only: one cycle is one pulse, +1 and -1 in turn.
+    """
+
+    mode: Literal["elbow_pulse", "radioulnar_alternating", "active_training"] = "elbow_pulse"
+    joint: Literal["elbow", "wrist", "radioulnar"] = "elbow"
+    training_torque_nm: tuple[float, float, float] = (3.0, 0.5, 0.3)
     cycle_period_s: float = Field(1.0, gt=0.2, le=10.0)
     rise_fraction: float = Field(0.2, gt=0.0, lt=1.0)
     hold_fraction: float = Field(0.3, ge=0.0, lt=1.0)
@@ -64,6 +86,8 @@ class ProtocolConfig(ConfigModel):
     def _phases_fit_in_a_cycle(self) -> "ProtocolConfig":
         if self.rise_fraction + self.hold_fraction + self.release_fraction > 1.0:
             raise ValueError("rise_fraction + hold_fraction + release_fraction must not exceed 1")
+        if not all(0.0 < x <= 100.0 for x in self.training_torque_nm):
+            raise ValueError("training_torque_nm must lie in (0, 100] N m")
         return self
 
     @property
@@ -76,8 +100,9 @@ class PulseSchedule:
     """Growing table of intended pulses; rows as the module's column constants.
 
     ``peak_torque_nm`` is the subject's nominal peak torque of the primary muscle (N m),
-    ``max_torque_nm`` and ``force_exponent`` the three muscles' force curves; the row's
-    drive peak is the neural drive whose steady force equals the jittered target.
+    ``max_torque_nm`` and ``force_exponent`` the muscles' force curves (indexed by muscle
+    number); the row's drive peak is the neural drive whose steady force equals the jittered
+    target.
     """
 
     def __init__(
@@ -110,8 +135,9 @@ class PulseSchedule:
             cycle_no = len(self.table) + k
             if p.mode == "elbow_pulse":
                 muscle, direction = 0, 1.0
-            else:  # supination (+1, supinator) then pronation (-1, pronator teres)
-                muscle, direction = (2, 1.0) if cycle_no % 2 == 0 else (1, -1.0)
+            else:  # +1 then -1 in turn: supination (supinator) / pronation (pronator teres), or the trained joint
+                direction = 1.0 if cycle_no % 2 == 0 else -1.0
+                muscle = muscle_for(p.joint if p.mode == "active_training" else "radioulnar", direction)
             drive = min(1.0, (target / self.max_torque_nm[muscle]) ** (1.0 / self.force_exponent[muscle]))
             rows[k] = (t, t + d[0], t + d[0] + d[1], t + d[0] + d[1] + d[2], t + sum(d), drive, muscle, direction)
             t += sum(d)

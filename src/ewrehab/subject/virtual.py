@@ -1,13 +1,16 @@
 """The virtual subject: a seeded simulated person producing 3-channel sEMG, muscle torque,
 joint angles and a 3-axis handle-force sensor reading (the embedded default data source).
 
-Per sample (one numba kernel, :func:`subject_tick`): protocol drive -> first-order
-activation dynamics (Thelen 2003 form) -> (a) sEMG = activation-modulated, band-limited
-noise whose spectrum slides down with fatigue, plus crosstalk, baseline noise, mains and
-motion drift; (b) force = muscle force curve of the activation delayed by the
-electromechanical delay -> joint torques -> prescribed joint angles -> the sensor-frame handle
-force at the current pose (:func:`handle_force_for_torques`, on ``force_torque.pose_into``) ->
-the sensor reading (handle weight, bias, noise, quantisation). SI units throughout.
+Per sample (:func:`subject_tick`): protocol drive -> first-order activation dynamics (Thelen
+2003 form) of six muscles (three with an sEMG channel, three torque-only) -> force = muscle
+force curve of the activation delayed by the electromechanical delay -> joint torques
+(:func:`muscle_tick`) -> prescribed joint angles -> sEMG = activation-modulated, band-limited
+noise whose spectrum slides down with fatigue, plus crosstalk, baseline noise, mains and motion
+drift (:func:`emg_tick`) -> the sensor-frame handle force at the current pose
+(:func:`handle_force_for_torques`, on ``force_torque.pose_into``) -> the sensor reading (handle
+weight, bias, noise, quantisation). In closed loop (:func:`closed_loop_tick`, for a robot plant
+that computes the motion and the sensor itself) only the muscle and sEMG kernels run, the
+motion drift taking the joint speed from the caller. SI units throughout.
 
 ``simulate`` is ``start`` followed by one ``process_block`` over the whole run; ``step`` is
 ``process_block`` of one sample; all run the same kernel, so they agree exactly. Random
@@ -29,10 +32,12 @@ from ..errors import UserInputError
 from ..sensing.emg_filter import sos_tick
 from ..sensing.force_torque import P_WEIGHT as FT_WEIGHT
 from ..sensing.force_torque import ForceTorqueConverter, HandleGeometry, elbow_lever_m, pack_params, pose_into
-from .protocol import DIRECTION, DRIVE_PEAK, HOLD_END, MUSCLE, ONSET, PERIOD_END, RELEASE_END, RISE_END
-from .protocol import ConfigModel, ProtocolConfig, PulseSchedule
+from .protocol import DIRECTION, DRIVE_PEAK, HOLD_END, JOINTS, MUSCLE, MUSCLE_JOINT, MUSCLE_SIGN, MUSCLES, ONSET
+from .protocol import PERIOD_END, RELEASE_END, RISE_END, ConfigModel, ProtocolConfig, PulseSchedule
 
-EMG_CHANNELS = ("biceps", "pronator_teres", "supinator")
+N_EMG, N_MUS = 3, 6
+EMG_CHANNELS = MUSCLES[:N_EMG]  # biceps, pronator teres, supinator: one sEMG channel each
+TORQUE_ONLY_MUSCLES = MUSCLES[N_EMG:]  # triceps, wrist abductors, wrist adductors: no sEMG channel
 Vec3 = tuple[float, float, float]
 
 # --- packed parameter layout of the kernels --------------------------------------------------
@@ -41,17 +46,22 @@ P_MAINS_HZ, P_MODE, P_ALPHA0, P_ALPHA1, P_BETA, P_GAMMA0, P_GAMMA_AMP, P_REF_TOR
 P_SENSOR_SIGMA, P_SENSOR_RES = 16, 17
 P_BIAS, P_WEIGHT = 18, 21  # sensor bias (3, N, sensor frame), handle weight m_h g (3, N, in {O})
 N_PAR = 24
-C_TMAX, C_EXPO, C_GAIN, C_BASE, C_MAINS_A, C_MAINS_PH, C_DRIFT_REST, C_DRIFT_MOT = range(8)
-N_CHP = 8
+MP_TMAX, MP_EXPO, MP_JOINT, MP_SIGN = range(4)  # per muscle (rows of MUSCLES)
+N_MP = 4
+C_GAIN, C_BASE, C_MAINS_A, C_MAINS_PH, C_DRIFT_REST, C_DRIFT_MOT = range(6)  # per sEMG channel / muscle
+N_CHP = 6
 S_I, S_K, S_PTR, S_Q0 = 0, 1, 2, 3  # sample index, cycle pointer, delay-line pointer, previous q (3)
 N_ST = 6
 M_ACT, M_EFFORT, M_TW1, M_TW2 = range(4)
-# Columns of one output row.
-O_EMG, O_Q, O_TAU, O_DRIVE, O_ACT, O_FATIGUE, O_FSENS, O_FTRUE = 0, 3, 6, 9, 12, 15, 18, 21
-O_HANDLE = 24
-N_OUT = 25
-N_WHITE = 15  # per sample: fresh-spectrum (3), fatigued-spectrum (3), baseline (3), drift (3), sensor (3)
-MODES = {"elbow_pulse": 0, "radioulnar_alternating": 1}
+# Columns of one output row: the muscle part (closed and open loop), then the open-loop part.
+O_EMG, O_TAU, O_DRIVE, O_ACT, O_FATIGUE, O_INTENDED, O_DIRECTION = 0, 3, 6, 12, 18, 21, 24
+N_OUT_MUSCLE = 25
+O_Q, O_FSENS, O_FTRUE, O_HANDLE = 25, 28, 31, 34
+N_OUT = 35
+N_PHYS = 12  # physiology normals per sample: fresh-spectrum (3), fatigued-spectrum (3), baseline (3), drift (3)
+N_WHITE = 15  # open loop: the physiology normals, then sensor noise (3)
+MODES = {"elbow_pulse": 0, "radioulnar_alternating": 1, "active_training": 2}
+MODE_TRAINING = 2
 
 
 def _u(rng: np.random.Generator, lo: float, hi: float, n: int | None = None):
@@ -63,8 +73,10 @@ def _u(rng: np.random.Generator, lo: float, hi: float, n: int | None = None):
 class SubjectParams(ConfigModel):
     """Everything about the person (and their electrodes) that differs between subjects.
 
-    Per-muscle tuples are ordered (biceps, pronator teres, supinator). Units in the names or SI.
-    Defaults are mid-range values; :meth:`draw` draws a subject from a seed.
+    Per-muscle tuples are ordered (biceps, pronator teres, supinator), the ``torque_only_*``
+    ones (triceps, wrist abductors, wrist adductors); the activation dynamics, EMD, twitch and
+    co-activation are shared by all six. Units in the names or SI. Defaults are mid-range
+    values; :meth:`draw` draws a subject from a seed.
     """
 
     max_torque_nm: Vec3 = (60.0, 6.0, 6.0)
@@ -91,13 +103,15 @@ class SubjectParams(ConfigModel):
     period_scale: float = Field(1.0, gt=0.0)
     force_scale: float = Field(1.0, gt=0.0)
     sensor_bias_n: Vec3 = (0.0, 0.0, 0.0)
+    torque_only_max_torque_nm: Vec3 = (40.0, 11.0, 9.0)
+    torque_only_force_exponent: Vec3 = (1.4, 1.4, 1.4)
 
     @model_validator(mode="after")
     def _check_ranges(self) -> "SubjectParams":
-        if min(self.max_torque_nm) <= 0:
-            raise ValueError("max_torque_nm must be positive")
-        if not all(0.3 <= p <= 4.0 for p in self.force_exponent):
-            raise ValueError("force_exponent must lie in [0.3, 4]")
+        if min(self.max_torque_nm + self.torque_only_max_torque_nm) <= 0:
+            raise ValueError("max_torque_nm and torque_only_max_torque_nm must be positive")
+        if not all(0.3 <= p <= 4.0 for p in self.force_exponent + self.torque_only_force_exponent):
+            raise ValueError("force_exponent and torque_only_force_exponent must lie in [0.3, 4]")
         if min(self.emg_corner_hz) * self.fatigue_corner_ratio <= self.emg_highpass_hz:
             raise ValueError("emg_corner_hz * fatigue_corner_ratio must exceed emg_highpass_hz")
         nonneg = (
@@ -110,7 +124,8 @@ class SubjectParams(ConfigModel):
 
     @classmethod
     def draw(cls, seed: int = 0, **overrides) -> "SubjectParams":
-        """A subject drawn from ``seed`` (fixed draw order; ``overrides`` replace drawn fields)."""
+        """A subject drawn from ``seed`` (fixed draw order, new fields drawn after the older
+        ones so that a seed keeps its subject; ``overrides`` replace drawn fields)."""
         rng = _streams(seed)[0]
         off = rng.uniform(0.02, 0.10, 6)
         drawn = dict(
@@ -139,6 +154,8 @@ class SubjectParams(ConfigModel):
             period_scale=_u(rng, 0.9, 1.1),
             force_scale=_u(rng, 0.8, 1.2),
             sensor_bias_n=tuple(float(v) for v in rng.normal(0.0, 0.3, 3)),
+            torque_only_max_torque_nm=(_u(rng, 30.0, 50.0), _u(rng, 8.0, 14.0), _u(rng, 6.0, 12.0)),
+            torque_only_force_exponent=_u(rng, 1.2, 1.6, 3),
         )
         drawn.update(overrides)
         return cls(**drawn)
@@ -213,22 +230,26 @@ def handle_force_for_torques(ftp: np.ndarray, q: np.ndarray, tau: np.ndarray, f:
 
 
 @njit(cache=True, nogil=True)
-def subject_tick(par, chp, xtalk, ftp, sched, sos_fr, sos_fa, sos_dr, st, mus, buf, z_fr, z_fa, z_dr, w, out):
-    """One sample of the person and the force sensor; mutates the state arrays and writes the
-    output row ``out`` (columns ``O_*``: sEMG V, q rad, joint torques N m, drive, activation,
-    fatigue, sensor reading N, true handle force N, elbow-equivalent handle force N).
-    ``w`` holds 15 standard-normal numbers for this sample."""
-    fs = par[P_FS]
-    dt = 1.0 / fs
-    i = st[S_I]
-    t = i * dt
+def muscle_tick(par, mp, sched, st, mus, buf, out):
+    """Drive, activation, fatigue and joint torques of the six muscles at sample ``st[S_I]``;
+    mutates the state arrays and writes the columns O_TAU (N m), O_DRIVE, O_ACT (6 each),
+    O_FATIGUE (sEMG muscles), O_INTENDED (N m) and O_DIRECTION of ``out``."""
+    dt = 1.0 / par[P_FS]
+    t = st[S_I] * dt
     u_int, prim = pulse_drive(sched, st, t)
+    # co-activation reaches the other sEMG muscles, in active training all other muscles
+    spread = N_MUS if par[P_MODE] == MODE_TRAINING else N_EMG
     # activation dynamics (Thelen 2003), fatigue (accumulated effort), delay line of the EMD
     L = buf.shape[1]
     ptr = int(st[S_PTR])
     rd = (ptr + 1) % L
-    for j in range(3):
-        u = u_int if j == prim else par[P_COACT] * u_int
+    for j in range(N_MUS):
+        if j == prim:
+            u = u_int
+        elif j < spread:
+            u = par[P_COACT] * u_int
+        else:
+            u = 0.0
         a = mus[M_ACT, j]
         if u > a:
             tau = par[P_TAU_ACT] * (0.5 + 1.5 * a)
@@ -236,26 +257,67 @@ def subject_tick(par, chp, xtalk, ftp, sched, sos_fr, sos_fa, sos_dr, st, mus, b
             tau = par[P_TAU_DEACT] / (0.5 + 1.5 * a)
         a += (u - a) * (1.0 - math.exp(-dt / tau))
         mus[M_ACT, j] = a
-        mus[M_EFFORT, j] += dt * (a - mus[M_EFFORT, j] / par[P_T_REC])
         buf[j, ptr] = a
         out[O_DRIVE + j] = u
         out[O_ACT + j] = a
-        out[O_FATIGUE + j] = mus[M_EFFORT, j] / (mus[M_EFFORT, j] + par[P_E_HALF])
+        if j < N_EMG:
+            mus[M_EFFORT, j] += dt * (a - mus[M_EFFORT, j] / par[P_T_REC])
+            out[O_FATIGUE + j] = mus[M_EFFORT, j] / (mus[M_EFFORT, j] + par[P_E_HALF])
     st[S_PTR] = rd
     # muscle force curve of the delayed (optionally twitch-filtered) activation -> joint torques
-    force = np.empty(3)
-    for j in range(3):
+    for k in range(3):
+        out[O_TAU + k] = 0.0
+        out[O_INTENDED + k] = 0.0
+    for j in range(N_MUS):
         ad = buf[j, rd]
         if par[P_TWITCH] > 0.0:
             c = 1.0 - math.exp(-dt / par[P_TWITCH])
             mus[M_TW1, j] += c * (ad - mus[M_TW1, j])
             mus[M_TW2, j] += c * (mus[M_TW1, j] - mus[M_TW2, j])
             ad = mus[M_TW2, j]
-        force[j] = chp[j, C_TMAX] * ad ** chp[j, C_EXPO] if ad > 0.0 else 0.0
-    tau_j = np.empty(3)
-    tau_j[0] = force[0]
-    tau_j[1] = 0.0
-    tau_j[2] = force[2] - force[1]
+        force = mp[j, MP_TMAX] * ad ** mp[j, MP_EXPO] if ad > 0.0 else 0.0
+        out[O_TAU + int(mp[j, MP_JOINT])] += mp[j, MP_SIGN] * force
+    # intention: the steady torque of the primary muscle's drive, on its joint
+    if prim >= 0:
+        out[O_INTENDED + int(mp[prim, MP_JOINT])] = mp[prim, MP_SIGN] * mp[prim, MP_TMAX] * u_int ** mp[prim, MP_EXPO]
+        out[O_DIRECTION] = mp[prim, MP_SIGN]
+    else:
+        out[O_DIRECTION] = 0.0
+
+
+@njit(cache=True, nogil=True)
+def emg_tick(par, chp, xtalk, sos_fr, sos_fa, sos_dr, st, mus, z_fr, z_fa, z_dr, w, speed, out):
+    """The three sEMG channels (V) at sample ``st[S_I]`` into ``out[O_EMG:O_EMG + 3]`` from the
+    activations and fatigue :func:`muscle_tick` left: per-muscle sources, crosstalk, baseline
+    noise, mains, motion drift at joint speed ``speed`` (rad/s); ``w`` holds 12 normals."""
+    t = st[S_I] * (1.0 / par[P_FS])
+    src = np.empty(3)
+    for j in range(3):
+        phi = out[O_FATIGUE + j]
+        y1 = sos_tick(sos_fr[j], z_fr[j], w[j])
+        y2 = sos_tick(sos_fa[j], z_fa[j], w[3 + j])
+        amp = chp[j, C_GAIN] * mus[M_ACT, j] * (1.0 + par[P_AMP_GAIN] * phi)
+        src[j] = amp * (math.sqrt(1.0 - phi) * y1 + math.sqrt(phi) * y2)
+    for c in range(3):
+        e = 0.0
+        for j in range(3):
+            e += xtalk[c, j] * src[j]
+        e += chp[c, C_BASE] * w[6 + c]
+        e += chp[c, C_MAINS_A] * math.sin(2.0 * math.pi * par[P_MAINS_HZ] * t + chp[c, C_MAINS_PH])
+        d = sos_tick(sos_dr, z_dr[c], w[9 + c])
+        e += (chp[c, C_DRIFT_REST] + chp[c, C_DRIFT_MOT] * speed) * d
+        out[O_EMG + c] = e
+
+
+@njit(cache=True, nogil=True)
+def subject_tick(par, mp, chp, xtalk, ftp, sched, sos_fr, sos_fa, sos_dr, st, mus, buf, z_fr, z_fa, z_dr, w, out):
+    """One open-loop sample of the person and the force sensor; mutates the state arrays and
+    writes the output row ``out`` (columns ``O_*``: the muscle part of :func:`muscle_tick` and
+    :func:`emg_tick`, then q rad, sensor reading N, true handle force N, elbow-equivalent handle
+    force N). ``w`` holds 15 standard-normal numbers for this sample."""
+    fs = par[P_FS]
+    muscle_tick(par, mp, sched, st, mus, buf, out)
+    tau_j = out[O_TAU : O_TAU + 3]
     # prescribed kinematics following the normalised force
     q = np.empty(3)
     if par[P_MODE] == 0.0:
@@ -273,25 +335,8 @@ def subject_tick(par, chp, xtalk, ftp, sched, sos_fr, sos_fa, sos_dr, st, mus, b
         speed += d * d
         st[S_Q0 + j] = q[j]
         out[O_Q + j] = q[j]
-        out[O_TAU + j] = tau_j[j]
     speed = math.sqrt(speed) * fs
-    # sEMG: per-muscle sources, crosstalk, baseline noise, mains, motion drift
-    src = np.empty(3)
-    for j in range(3):
-        phi = out[O_FATIGUE + j]
-        y1 = sos_tick(sos_fr[j], z_fr[j], w[j])
-        y2 = sos_tick(sos_fa[j], z_fa[j], w[3 + j])
-        amp = chp[j, C_GAIN] * mus[M_ACT, j] * (1.0 + par[P_AMP_GAIN] * phi)
-        src[j] = amp * (math.sqrt(1.0 - phi) * y1 + math.sqrt(phi) * y2)
-    for c in range(3):
-        e = 0.0
-        for j in range(3):
-            e += xtalk[c, j] * src[j]
-        e += chp[c, C_BASE] * w[6 + c]
-        e += chp[c, C_MAINS_A] * math.sin(2.0 * math.pi * par[P_MAINS_HZ] * t + chp[c, C_MAINS_PH])
-        d = sos_tick(sos_dr, z_dr[c], w[9 + c])
-        e += (chp[c, C_DRIFT_REST] + chp[c, C_DRIFT_MOT] * speed) * d
-        out[O_EMG + c] = e
+    emg_tick(par, chp, xtalk, sos_fr, sos_fa, sos_dr, st, mus, z_fr, z_fa, z_dr, w, speed, out)
     # handle force at the sensor and the sensor reading (handle weight + bias + noise, quantised)
     f = np.empty(3)
     RS = np.empty((3, 3))
@@ -303,14 +348,32 @@ def subject_tick(par, chp, xtalk, ftp, sched, sos_fr, sos_fa, sos_dr, st, mus, b
         v = f[c] + weight + par[P_BIAS + c] + par[P_SENSOR_SIGMA] * w[12 + c]
         out[O_FTRUE + c] = f[c]
         out[O_FSENS + c] = res * math.floor(v / res + 0.5) if res > 0.0 else v
-    st[S_I] = i + 1.0
+    st[S_I] += 1.0
 
 
 @njit(cache=True, nogil=True)
-def subject_block(par, chp, xtalk, ftp, sched, sos_fr, sos_fa, sos_dr, st, mus, buf, z_fr, z_fa, z_dr, w, out):
-    """Run :func:`subject_tick` over ``w`` (n, 15) into ``out`` (n, 25)."""
+def subject_block(par, mp, chp, xtalk, ftp, sched, sos_fr, sos_fa, sos_dr, st, mus, buf, z_fr, z_fa, z_dr, w, out):
+    """Run :func:`subject_tick` over ``w`` (n, 15) into ``out`` (n, N_OUT)."""
     for i in range(w.shape[0]):
-        subject_tick(par, chp, xtalk, ftp, sched, sos_fr, sos_fa, sos_dr, st, mus, buf, z_fr, z_fa, z_dr, w[i], out[i])
+        subject_tick(par, mp, chp, xtalk, ftp, sched, sos_fr, sos_fa, sos_dr, st, mus, buf, z_fr, z_fa, z_dr, w[i], out[i])
+
+
+@njit(cache=True, nogil=True)
+def closed_loop_tick(par, mp, chp, xtalk, sched, sos_fr, sos_fa, sos_dr, st, mus, buf, z_fr, z_fa, z_dr, w, qd, out):
+    """One closed-loop sample: muscles and sEMG only (the plant moves the joints and reads the
+    sensor). ``qd`` (3, rad/s) is the joint velocity for the motion drift, ``w`` 12 normals;
+    writes the muscle part ``out[:N_OUT_MUSCLE]``."""
+    muscle_tick(par, mp, sched, st, mus, buf, out)
+    speed = math.sqrt(qd[0] * qd[0] + qd[1] * qd[1] + qd[2] * qd[2])
+    emg_tick(par, chp, xtalk, sos_fr, sos_fa, sos_dr, st, mus, z_fr, z_fa, z_dr, w, speed, out)
+    st[S_I] += 1.0
+
+
+@njit(cache=True, nogil=True)
+def closed_loop_block(par, mp, chp, xtalk, sched, sos_fr, sos_fa, sos_dr, st, mus, buf, z_fr, z_fa, z_dr, w, qd, out):
+    """Run :func:`closed_loop_tick` over ``w`` (n, 12) and ``qd`` (n, 3) into ``out`` (n, N_OUT_MUSCLE)."""
+    for i in range(w.shape[0]):
+        closed_loop_tick(par, mp, chp, xtalk, sched, sos_fr, sos_fa, sos_dr, st, mus, buf, z_fr, z_fa, z_dr, w[i], qd[i], out[i])
 
 
 @njit(cache=True, nogil=True)
@@ -440,6 +503,49 @@ class SubjectRecording:
         )
 
 
+@dataclass
+class ClosedLoopSample:
+    """One closed-loop tick (units and meaning as in :class:`ClosedLoopRecording`)."""
+
+    t: float
+    emg: np.ndarray
+    tau_muscle: np.ndarray
+    drive: np.ndarray
+    activation: np.ndarray
+    fatigue: np.ndarray
+    intended_torque: np.ndarray
+    intent_direction: int
+    cycles: list[tuple[float, float, int]]
+
+
+@dataclass
+class ClosedLoopRecording:
+    """The subject's side of a closed-loop run (the plant owns motion and force sensor).
+
+    ``emg`` (n, 3, V) follows ``emg_channels``; ``tau_muscle`` (n, 3, N m) are the muscle
+    torques on (elbow, wrist, radioulnar), positive = flexion / abduction (radial deviation) /
+    supination; ``drive`` and ``activation`` (n, 6, 0..1) follow ``muscles``; ``fatigue``
+    (n, 3) is that of the sEMG muscles. ``intended_torque`` (n, 3, N m) is the joint torque the
+    subject intends: the steady torque of the primary muscle's drive, on its joint (no
+    co-activation, dynamics or EMD). ``intent_direction`` (n,) is the pulse in progress (+1,
+    -1; 0 outside pulses). ``cycles`` lists the intended pulses starting in this block as
+    (onset_s, offset_s, direction).
+    """
+
+    fs_hz: float
+    t: np.ndarray
+    emg: np.ndarray
+    tau_muscle: np.ndarray
+    drive: np.ndarray
+    activation: np.ndarray
+    fatigue: np.ndarray
+    intended_torque: np.ndarray
+    intent_direction: np.ndarray
+    cycles: list[tuple[float, float, int]]
+    emg_channels: tuple[str, str, str] = EMG_CHANNELS
+    muscles: tuple[str, ...] = MUSCLES
+
+
 # --- the subject -------------------------------------------------------------------------------
 
 
@@ -449,7 +555,13 @@ class VirtualSubject:
 
     ``seed`` drives the subject draw (unless ``params`` is given), the jitter of the pulse
     schedule and all noise. The protocol's nominal peak (``peak_force_n`` at the handle in the
-    elbow mode, ``peak_torque_nm`` in the radioulnar mode) is scaled by ``params.force_scale``.
+    elbow mode, ``peak_torque_nm`` in the radioulnar mode, the joint's ``training_torque_nm``
+    in active training) is scaled by ``params.force_scale``.
+
+    ``start(fs, closed_loop=True)`` runs the subject against an external plant (required for
+    ``mode="active_training"``): ``step(qd)`` / ``process_block(n, qd)`` then return
+    :class:`ClosedLoopSample` / :class:`ClosedLoopRecording` (sEMG, muscle torques, drive,
+    activation, intention) and prescribe no angles and synthesise no sensor reading.
     """
 
     def __init__(
@@ -476,17 +588,26 @@ class VirtualSubject:
         p = self.protocol
         if p.mode == "elbow_pulse":
             return p.peak_force_n * elbow_lever_m(self.rest_pose(), self.setup.geometry) * self.params.force_scale
+        if p.mode == "active_training":
+            return p.training_torque_nm[JOINTS.index(p.joint)] * self.params.force_scale
         return p.peak_torque_nm * self.params.force_scale
 
-    def start(self, fs_hz: float = 1000.0) -> None:
-        """Reset to the beginning of the run (rested subject, t = 0) at sampling rate ``fs_hz``."""
+    def start(self, fs_hz: float = 1000.0, closed_loop: bool = False) -> None:
+        """Reset to the beginning of the run (rested subject, t = 0) at sampling rate ``fs_hz``;
+        ``closed_loop`` leaves motion and force sensor to an external plant."""
         if not (math.isfinite(fs_hz) and fs_hz > 0):
             raise UserInputError(f"sampling rate must be positive, got {fs_hz} Hz")
         sp, su, pr = self.params, self.setup, self.protocol
+        if pr.mode == "active_training" and not closed_loop:
+            raise UserInputError("active_training needs a plant to move the joint: start(fs_hz, closed_loop=True)")
         _, rng_sched, self._rng_phys, self._rng_sensor = _streams(self.seed)
         q0 = self.rest_pose()
         ref = self.reference_torque_nm()
-        self.schedule = PulseSchedule(pr, rng_sched, sp.period_scale, ref, sp.max_torque_nm, sp.force_exponent)
+        mp = np.empty((N_MUS, N_MP))
+        mp[:, MP_TMAX] = sp.max_torque_nm + sp.torque_only_max_torque_nm
+        mp[:, MP_EXPO] = sp.force_exponent + sp.torque_only_force_exponent
+        mp[:, MP_JOINT], mp[:, MP_SIGN] = MUSCLE_JOINT, MUSCLE_SIGN
+        self.schedule = PulseSchedule(pr, rng_sched, sp.period_scale, ref, mp[:, MP_TMAX], mp[:, MP_EXPO])
         ftp = pack_params(su.geometry)
         par = np.zeros(N_PAR)
         par[P_FS] = fs_hz
@@ -499,9 +620,8 @@ class VirtualSubject:
         par[P_SENSOR_SIGMA], par[P_SENSOR_RES] = su.sensor_noise_n, su.sensor_resolution_n
         par[P_BIAS : P_BIAS + 3] = sp.sensor_bias_n
         par[P_WEIGHT : P_WEIGHT + 3] = ftp[FT_WEIGHT]
-        chp = np.zeros((3, N_CHP))
-        chp[:, C_TMAX], chp[:, C_EXPO], chp[:, C_GAIN] = sp.max_torque_nm, sp.force_exponent, sp.emg_peak_rms_v
-        chp[:, C_BASE], chp[:, C_MAINS_A] = sp.baseline_noise_v, sp.mains_amplitude_v
+        chp = np.zeros((N_EMG, N_CHP))
+        chp[:, C_GAIN], chp[:, C_BASE], chp[:, C_MAINS_A] = sp.emg_peak_rms_v, sp.baseline_noise_v, sp.mains_amplitude_v
         chp[:, C_MAINS_PH], chp[:, C_DRIFT_REST] = sp.mains_phase_rad, sp.drift_rest_v
         chp[:, C_DRIFT_MOT] = sp.drift_motion_v_per_rad_s
         if not su.mains_hz < 0.5 * fs_hz:
@@ -512,15 +632,16 @@ class VirtualSubject:
         tired = [emg_shape_sos(c * sp.fatigue_corner_ratio, sp.emg_highpass_hz, fs_hz) for c in sp.emg_corner_hz]
         self._sos_fr, self._sos_fa = np.stack(fresh), np.stack(tired)
         self._sos_dr = _unit_gain(signal.butter(2, sp.drift_corner_hz, "lowpass", fs=fs_hz, output="sos"), fs_hz)
-        self._par, self._chp, self._ftp = par, chp, ftp
+        self._par, self._mp, self._chp, self._ftp = par, mp, chp, ftp
         self._xtalk = np.ascontiguousarray(np.array(sp.crosstalk, dtype=np.float64))
         self._st = np.zeros(N_ST)
         self._st[S_Q0 : S_Q0 + 3] = q0
-        self._mus = np.zeros((4, 3))
-        self._buf = np.zeros((3, int(round(sp.emd_s * fs_hz)) + 1))
+        self._mus = np.zeros((4, N_MUS))
+        self._buf = np.zeros((N_MUS, int(round(sp.emd_s * fs_hz)) + 1))
         self._z_fr = np.zeros((3, self._sos_fr.shape[1], 2))
         self._z_fa = np.zeros((3, self._sos_fa.shape[1], 2))
         self._z_dr = np.zeros((3, self._sos_dr.shape[0], 2))
+        self.closed_loop = bool(closed_loop)
         self.fs_hz = float(fs_hz)
 
     @property
@@ -528,26 +649,55 @@ class VirtualSubject:
         """Samples produced since ``start``."""
         return int(self._st[S_I]) if self.fs_hz is not None else 0
 
-    def process_block(self, n: int) -> SubjectRecording:
-        """The next ``n`` samples; state carries over to the next call."""
+    def cycles_until(self, t_s: float) -> list[tuple[float, float, int]]:
+        """The intended pulses (onset_s, offset_s, direction) starting before ``t_s`` (s) of the
+        run begun by ``start`` (drawing the schedule ahead changes nothing)."""
+        if self.fs_hz is None:
+            raise UserInputError("call start() before asking for the cycles")
+        self.schedule.cover_time(t_s)
+        return self._cycles(-math.inf, t_s)
+
+    def _cycles(self, t0_s: float, t1_s: float) -> list[tuple[float, float, int]]:
+        """Scheduled pulses with t0_s <= onset < t1_s as (onset_s, offset_s, direction)."""
+        tab = self.schedule.table
+        sel = (tab[:, ONSET] >= t0_s) & (tab[:, ONSET] < t1_s)
+        return [(float(r[ONSET]), float(r[RELEASE_END]), int(r[DIRECTION])) for r in tab[sel]]
+
+    def pulse_end_s(self, n_cycles: int) -> float:
+        """Offset (s, end of the release) of the ``n_cycles``-th intended pulse of the run."""
+        if self.fs_hz is None:
+            raise UserInputError("call start() before asking for the cycles")
+        if n_cycles < 1:
+            raise UserInputError(f"n_cycles must be >= 1, got {n_cycles}")
+        self.schedule.cover_cycles(n_cycles)
+        return float(self.schedule.table[n_cycles - 1, RELEASE_END])
+
+    def process_block(self, n: int, qd: np.ndarray | None = None) -> SubjectRecording | ClosedLoopRecording:
+        """The next ``n`` samples; state carries over to the next call. In closed loop ``qd``
+        (rad/s, (3,) held or (n, 3) per sample; None = still) is the joint velocity the
+        motion drift of the sEMG follows; open loop takes the prescribed angles' speed."""
         if self.fs_hz is None:
             raise UserInputError("call start() before step() or process_block()")
         if n < 0:
             raise UserInputError(f"number of samples must be >= 0, got {n}")
+        if qd is not None and not self.closed_loop:
+            raise UserInputError("qd is taken in closed loop only: start(fs_hz, closed_loop=True)")
         i0, fs = self.n_samples_done, self.fs_hz
         self.schedule.cover_time((i0 + n) / fs)
+        cycles = self._cycles(i0 / fs, (i0 + n) / fs)
+        sched = np.ascontiguousarray(self.schedule.table)
+        if self.closed_loop:
+            return self._closed_loop_block(n, qd, sched, cycles)
         w = np.empty((n, N_WHITE))
-        w[:, :12] = self._rng_phys.standard_normal((n, 12))
-        w[:, 12:] = self._rng_sensor.standard_normal((n, 3))
+        w[:, :N_PHYS] = self._rng_phys.standard_normal((n, N_PHYS))
+        w[:, N_PHYS:] = self._rng_sensor.standard_normal((n, 3))
         out = np.empty((n, N_OUT))
         subject_block(
-            self._par, self._chp, self._xtalk, self._ftp, np.ascontiguousarray(self.schedule.table),
+            self._par, self._mp, self._chp, self._xtalk, self._ftp, sched,
             self._sos_fr, self._sos_fa, self._sos_dr, self._st, self._mus, self._buf,
             self._z_fr, self._z_fa, self._z_dr, w, out,
         )  # fmt: skip
         col = lambda c: np.ascontiguousarray(out[:, c : c + 3])  # noqa: E731
-        tab = self.schedule.table
-        sel = (tab[:, ONSET] >= i0 / fs) & (tab[:, ONSET] < (i0 + n) / fs)
         return SubjectRecording(
             fs_hz=fs,
             t=np.arange(i0, i0 + n) / fs,
@@ -560,13 +710,56 @@ class VirtualSubject:
             drive=col(O_DRIVE),
             activation=col(O_ACT),
             fatigue=col(O_FATIGUE),
-            cycles=[(float(r[ONSET]), float(r[RELEASE_END]), int(r[DIRECTION])) for r in tab[sel]],
+            cycles=cycles,
             geometry=self.setup.geometry,
         )
 
-    def step(self) -> SubjectSample:
-        """The next sample (a ``process_block`` of length 1)."""
-        r = self.process_block(1)
+    def _closed_loop_block(self, n: int, qd, sched: np.ndarray, cycles: list) -> ClosedLoopRecording:
+        v = np.zeros((n, 3))
+        if qd is not None:
+            qd = np.asarray(qd, dtype=np.float64)
+            if qd.shape not in ((3,), (n, 3)):
+                raise UserInputError(f"qd must have shape (3,) or ({n}, 3) (joint velocities, rad/s), got {qd.shape}")
+            v[:] = qd
+            if not np.isfinite(v).all():
+                raise UserInputError("qd must be finite (joint velocities, rad/s)")
+        i0, fs = self.n_samples_done, self.fs_hz
+        w = self._rng_phys.standard_normal((n, N_PHYS))
+        out = np.empty((n, N_OUT_MUSCLE))
+        closed_loop_block(
+            self._par, self._mp, self._chp, self._xtalk, sched,
+            self._sos_fr, self._sos_fa, self._sos_dr, self._st, self._mus, self._buf,
+            self._z_fr, self._z_fa, self._z_dr, w, v, out,
+        )  # fmt: skip
+        cols = lambda c, k: np.ascontiguousarray(out[:, c : c + k])  # noqa: E731
+        return ClosedLoopRecording(
+            fs_hz=fs,
+            t=np.arange(i0, i0 + n) / fs,
+            emg=cols(O_EMG, 3),
+            tau_muscle=cols(O_TAU, 3),
+            drive=cols(O_DRIVE, N_MUS),
+            activation=cols(O_ACT, N_MUS),
+            fatigue=cols(O_FATIGUE, N_EMG),
+            intended_torque=cols(O_INTENDED, 3),
+            intent_direction=out[:, O_DIRECTION].astype(np.int64),
+            cycles=cycles,
+        )
+
+    def step(self, qd: np.ndarray | None = None) -> SubjectSample | ClosedLoopSample:
+        """The next sample (a ``process_block`` of length 1); ``qd`` (3, rad/s) in closed loop."""
+        r = self.process_block(1, qd)
+        if self.closed_loop:
+            return ClosedLoopSample(
+                t=float(r.t[0]),
+                emg=r.emg[0],
+                tau_muscle=r.tau_muscle[0],
+                drive=r.drive[0],
+                activation=r.activation[0],
+                fatigue=r.fatigue[0],
+                intended_torque=r.intended_torque[0],
+                intent_direction=int(r.intent_direction[0]),
+                cycles=r.cycles,
+            )
         return SubjectSample(
             t=float(r.t[0]),
             emg=r.emg[0],
@@ -581,13 +774,18 @@ class VirtualSubject:
         )
 
     def simulate(
-        self, duration_s: float | None = None, n_cycles: int | None = None, fs_hz: float = 1000.0
-    ) -> SubjectRecording:
+        self,
+        duration_s: float | None = None,
+        n_cycles: int | None = None,
+        fs_hz: float = 1000.0,
+        closed_loop: bool = False,
+    ) -> SubjectRecording | ClosedLoopRecording:
         """A fresh run from t = 0 lasting ``duration_s`` or exactly ``n_cycles`` pulse cycles
-        (up to the end of the last cycle's period): ``start`` + one ``process_block``."""
+        (up to the end of the last cycle's period): ``start`` + one ``process_block``
+        (in closed loop with the joints still, qd = 0)."""
         if (duration_s is None) == (n_cycles is None):
             raise UserInputError("give exactly one of duration_s or n_cycles")
-        self.start(fs_hz)
+        self.start(fs_hz, closed_loop)
         if n_cycles is not None:
             if n_cycles < 1:
                 raise UserInputError(f"n_cycles must be >= 1, got {n_cycles}")

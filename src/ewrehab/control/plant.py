@@ -1,0 +1,839 @@
+"""The simulated robot with the patient's arm in it: a 3-DOF elbow-wrist robot in MuJoCo, a
+parallel human arm chain tied to it by a compliant cuff, and the 3-axis force sensor.
+
+Joints (robot and arm alike, order of ``ewrehab.control.types.JOINTS``): elbow alpha about X
+of {O}, wrist beta about Y of the platform, radioulnar gamma about the forearm axis, so the
+handle pose is ``Rx(alpha) Ry(beta) Rz(gamma) R'(theta)`` as in ``sensing.force_torque``.
+The cuff is a joint-space spring-damper per joint (a fixed tendon ``q_human - q_robot`` with
+stiffness and damping, computed by MuJoCo inside every substep). One :meth:`ArmPlant.step` is
+one control tick ``dt = 1 / fs_hz`` of ``n_substeps`` MuJoCo steps.
+
+``true_model`` / ``nominal_model`` give the rigid-cuff dynamics ``M(q) qdd + C(q, qd) qd +
+G(q) = tau`` of robot + arm (analytic numba kernels; C from Christoffel symbols of M). SI units
+throughout (kg, m, s, rad, N, N*m); degrees only in ``*_deg`` parameters. See ``docs/plant.md``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+import mujoco
+import numpy as np
+from numba import njit
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from ..errors import UserInputError
+from ..sensing.force_torque import HandleGeometry, pack_params, pose_into
+from .types import JOINTS, JointState
+
+__all__ = [
+    "MODEL_PATH",
+    "LinkParams",
+    "PlantParams",
+    "PlantOutput",
+    "ArmPlant",
+    "ArmDynamics",
+    "build_mjmodel",
+    "true_model",
+    "nominal_model",
+    "mass_into",
+    "gravity_into",
+    "coriolis_into",
+    "sensor_reading_into",
+]
+
+#: The packaged MJCF (structure; every number is overwritten from :class:`PlantParams`).
+MODEL_PATH = Path(__file__).with_name("models") / "ewrehab_arm.xml"
+
+ROBOT_BODIES = ("r_forearm", "r_platform", "r_ring")
+HUMAN_BODIES = ("h_forearm", "h_hand")
+HUMAN_JOINTS = tuple(f"h_{j}" for j in JOINTS)
+HANDLE_RADIUS_M, HANDLE_LENGTH_M = 0.015, 0.10  # handle inertia: solid cylinder along sensor Z
+_FRICTION_TIMECONST_S = 1e-3  # frictionloss solref time constant (at least 2 substeps)
+
+Pos = Annotated[float, Field(gt=0.0)]
+NonNeg = Annotated[float, Field(ge=0.0)]
+Vec3 = tuple[float, float, float]
+PosVec3 = tuple[Pos, Pos, Pos]
+NonNegVec3 = tuple[NonNeg, NonNeg, NonNeg]
+
+
+class _Config(BaseModel):
+    """Frozen pydantic model whose invalid values raise :class:`UserInputError` (one line)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
+
+    def __init__(self, **data: Any) -> None:
+        try:
+            super().__init__(**data)
+        except ValidationError as exc:
+            err = exc.errors()[0]
+            loc = ".".join(str(p) for p in err["loc"]) + ": " if err["loc"] else ""
+            msg = f"invalid {type(self).__name__}: {loc}{err['msg']} (got {err.get('input')!r})"
+            raise UserInputError(msg) from None
+
+
+class LinkParams(_Config):
+    """One rigid link: mass (kg), centre of mass in the link frame (m), principal moments of
+    inertia about the centre of mass along the link axes (kg*m^2)."""
+
+    mass_kg: float = Field(gt=0.0, le=50.0)
+    com_m: Vec3 = (0.0, 0.0, 0.0)
+    inertia_kgm2: PosVec3
+
+    @field_validator("com_m")
+    @classmethod
+    def _com_near(cls, v: Vec3) -> Vec3:
+        if math.hypot(*v) > 1.0:
+            raise ValueError("centre of mass farther than 1 m from the joint (wrong units?)")
+        return v
+
+    @model_validator(mode="after")
+    def _triangle(self) -> "LinkParams":
+        a, b, c = self.inertia_kgm2
+        if a > (b + c) * (1 + 1e-9) or b > (a + c) * (1 + 1e-9) or c > (a + b) * (1 + 1e-9):
+            raise ValueError("principal moments violate the triangle inequality (not a rigid body)")
+        return self
+
+
+def _link(m: float, com: Vec3, inertia: Vec3) -> LinkParams:
+    return LinkParams(mass_kg=m, com_m=com, inertia_kgm2=inertia)
+
+
+#: Robot links (elbow link, wrist platform, radioulnar ring without the handle), see docs/plant.md.
+ROBOT_LINKS = (
+    _link(2.0, (0.0, 0.0, 0.13), (0.015, 0.015, 0.003)),
+    _link(0.6, (0.0, 0.0, 0.01), (0.0012, 0.0012, 0.0015)),
+    _link(0.4, (0.0, 0.0, 0.04), (0.0006, 0.0006, 0.0008)),
+)
+#: Human forearm (elbow frame, from O) and hand (radioulnar frame, from P): with h = 0.25 m
+#: they give 0.077 about the elbow, 0.003 about the wrist, 0.0018 about the forearm axis.
+HUMAN_FOREARM = _link(1.12, (0.0, 0.0, 0.11), (0.0216, 0.0216, 0.0012))
+HUMAN_HAND = _link(0.42, (0.0, 0.0, 0.06), (0.001488, 0.001488, 0.0018))
+
+
+class PlantParams(_Config):
+    """Everything about the simulated robot, arm, cuff and sensor (SI; ``*_deg`` in degrees).
+
+    Per-joint tuples are (elbow, wrist, radioulnar). ``torque_limit_nm`` saturates the joint
+    torque command; ``armature = gear_ratio**2 * rotor_inertia_kgm2`` is the reflected rotor
+    inertia. ``geometry`` places the platform (``h_m``), the sensor and handle (θ, n, m, handle
+    mass) and gravity; its default mounts the sensor at θ = π/4 so that T(q) is regular at γ = 0.
+    """
+
+    fs_hz: float = Field(1000.0, ge=50.0, le=20000.0)
+    n_substeps: int = Field(2, ge=1, le=64)
+    integrator: Literal["implicitfast", "implicit", "rk4", "euler"] = "implicitfast"
+    geometry: HandleGeometry = Field(default_factory=lambda: HandleGeometry(theta_rad=math.pi / 4))
+    robot_links: tuple[LinkParams, LinkParams, LinkParams] = ROBOT_LINKS
+    human_forearm: LinkParams = HUMAN_FOREARM
+    human_hand: LinkParams = HUMAN_HAND
+    joint_range_deg: tuple[tuple[float, float], tuple[float, float], tuple[float, float]] = (
+        (-100.0, 0.0),
+        (-35.0, 35.0),
+        (-85.0, 85.0),
+    )
+    coulomb_friction_nm: NonNegVec3 = (0.4, 0.15, 0.15)
+    viscous_damping_nms: NonNegVec3 = (0.3, 0.05, 0.05)
+    gear_ratio: PosVec3 = (100.0, 50.0, 50.0)
+    rotor_inertia_kgm2: NonNegVec3 = (1.2e-5, 3.0e-6, 3.0e-6)
+    torque_limit_nm: PosVec3 = (30.0, 8.0, 8.0)
+    human_stiffness_nm_per_rad: NonNegVec3 = (2.0, 1.0, 0.5)
+    human_damping_nms: NonNegVec3 = (0.2, 0.02, 0.02)
+    human_rest_deg: Vec3 = (-70.0, 0.0, 0.0)
+    cuff_stiffness_nm_per_rad: PosVec3 = (80.0, 6.0, 4.0)
+    cuff_damping_nms: NonNegVec3 = (1.0, 0.05, 0.035)
+    sensor_noise_n: float = Field(0.0, ge=0.0, le=100.0)
+    sensor_bias_n: Vec3 = (0.0, 0.0, 0.0)
+    sensor_resolution_n: float = Field(0.0, ge=0.0, le=100.0)
+
+    @field_validator("joint_range_deg")
+    @classmethod
+    def _ranges(cls, v):
+        for lo, hi in v:
+            if not -360.0 <= lo < hi <= 360.0:
+                raise ValueError(f"joint range ({lo}, {hi}) deg must satisfy -360 <= lo < hi <= 360")
+        return v
+
+    @property
+    def dt(self) -> float:
+        """Control period, s."""
+        return 1.0 / self.fs_hz
+
+    @property
+    def substep_s(self) -> float:
+        """MuJoCo timestep, s."""
+        return self.dt / self.n_substeps
+
+    @property
+    def armature_kgm2(self) -> np.ndarray:
+        """Reflected rotor inertia per joint, gear^2 * rotor inertia, kg*m^2."""
+        return np.asarray(self.gear_ratio) ** 2 * np.asarray(self.rotor_inertia_kgm2)
+
+    @property
+    def joint_range_rad(self) -> np.ndarray:
+        """(3, 2) mechanical limits, rad."""
+        return np.deg2rad(np.asarray(self.joint_range_deg, dtype=float))
+
+
+# --- the MuJoCo model --------------------------------------------------------------------------
+
+
+def _rz(a: float) -> np.ndarray:
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def _handle_link(geom: HandleGeometry) -> tuple[float, np.ndarray, np.ndarray]:
+    """Handle mass (kg), COM (m, sensor frame), principal inertia (kg*m^2, sensor axes)."""
+    m = max(geom.handle_mass_kg, 1e-6)  # a massless handle still needs a COM for the composite
+    r, L = HANDLE_RADIUS_M, HANDLE_LENGTH_M
+    ixx = m * (3 * r * r + L * L) / 12.0
+    return m, np.asarray(geom.handle_com_m, dtype=float), np.array([ixx, ixx, 0.5 * m * r * r])
+
+
+def _sensor_pose(geom: HandleGeometry) -> tuple[np.ndarray, np.ndarray]:
+    """Sensor frame in the radioulnar (ring) frame: position R'(θ)[0, n, m] (m) and quaternion."""
+    th = geom.theta_rad
+    pos = _rz(th) @ np.array([0.0, geom.n_m, geom.m_m])
+    return pos, np.array([math.cos(th / 2), 0.0, 0.0, math.sin(th / 2)])
+
+
+def _set_inertial(body, link: LinkParams) -> None:
+    body.mass = link.mass_kg
+    body.ipos = list(link.com_m)
+    body.inertia = list(link.inertia_kgm2)
+    body.iquat = [1.0, 0.0, 0.0, 0.0]
+    body.explicitinertial = True
+
+
+_INTEGRATORS = {
+    "implicitfast": mujoco.mjtIntegrator.mjINT_IMPLICITFAST,
+    "implicit": mujoco.mjtIntegrator.mjINT_IMPLICIT,
+    "rk4": mujoco.mjtIntegrator.mjINT_RK4,
+    "euler": mujoco.mjtIntegrator.mjINT_EULER,
+}
+
+
+def build_mjmodel(params: PlantParams | None = None, *, rigid: bool = False) -> mujoco.MjModel:
+    """Compile the packaged MJCF with ``params`` written into it.
+
+    ``rigid=True`` gives the rigid-cuff copy used to check :func:`true_model`: no human joints or
+    cuff tendons, the forearm and hand welded to the robot's elbow link and radioulnar ring.
+    """
+    p = PlantParams() if params is None else params
+    g = p.geometry
+    spec = mujoco.MjSpec.from_file(str(MODEL_PATH))
+    opt = spec.option
+    opt.timestep = p.substep_s
+    opt.integrator = _INTEGRATORS[p.integrator]
+    opt.gravity = list(g.gravity_o)
+    opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_AUTORESET)
+    for name, link in zip(ROBOT_BODIES, p.robot_links):
+        _set_inertial(spec.body(name), link)
+    spec.body("r_platform").pos = [0.0, 0.0, g.h_m]
+    spec.body("r_forearm").first_geom().fromto = [0.0, 0.0, 0.0, 0.0, 0.0, g.h_m]
+    handle = spec.body("handle")
+    handle.pos, handle.quat = (list(v) for v in _sensor_pose(g))
+    hm, hc, hi = _handle_link(g)
+    handle.mass, handle.ipos, handle.inertia, handle.iquat = hm, list(hc), list(hi), [1.0, 0.0, 0.0, 0.0]
+    rng = p.joint_range_rad
+    arm = p.armature_kgm2
+    friction_tc = max(_FRICTION_TIMECONST_S, 2.0 * p.substep_s)
+    for i, name in enumerate(JOINTS):
+        j = spec.joint(name)
+        j.range = list(rng[i])
+        j.damping = [p.viscous_damping_nms[i], 0.0, 0.0]
+        j.frictionloss = p.coulomb_friction_nm[i]
+        j.armature = float(arm[i])
+        j.solref_friction = [friction_tc, 1.0]
+        a = spec.actuator(f"m_{name}")
+        lim = p.torque_limit_nm[i]
+        a.ctrlrange = [-lim, lim]
+        a.forcerange = [-lim, lim]
+    if rigid:
+        for name in JOINTS:
+            spec.delete(spec.tendon(f"cuff_{name}"))
+        for name in HUMAN_BODIES[::-1]:
+            spec.delete(spec.body(name))
+        for parent, link, tag in (("r_forearm", p.human_forearm, "forearm"), ("r_ring", p.human_hand, "hand")):
+            b = spec.body(parent).add_body(name=f"rigid_{tag}")
+            _set_inertial(b, link)
+        return spec.compile()
+    _set_inertial(spec.body("h_forearm"), p.human_forearm)
+    _set_inertial(spec.body("h_hand"), p.human_hand)
+    spec.body("h_hand").pos = [0.0, 0.0, g.h_m]
+    spec.body("h_forearm").first_geom().fromto = [0.0, 0.0, 0.02, 0.0, 0.0, g.h_m - 0.01]
+    rest = np.deg2rad(p.human_rest_deg)
+    for i, name in enumerate(HUMAN_JOINTS):
+        j = spec.joint(name)
+        j.stiffness = [p.human_stiffness_nm_per_rad[i], 0.0, 0.0]
+        j.damping = [p.human_damping_nms[i], 0.0, 0.0]
+        j.springref = float(rest[i])
+    for i, name in enumerate(JOINTS):
+        t = spec.tendon(f"cuff_{name}")
+        t.stiffness = [p.cuff_stiffness_nm_per_rad[i], 0.0, 0.0]
+        t.damping = [p.cuff_damping_nms[i], 0.0, 0.0]
+        t.springlength = [0.0, 0.0]
+    return spec.compile()
+
+
+# --- rigid-body dynamics of robot + arm (cuff rigid) ---------------------------------------------
+
+# Layout of the dynamics parameter vector: h (m), gravity (3, m/s^2), armature (3, kg m^2), then
+# per level k = 0, 1, 2 (elbow link, platform, radioulnar ring): mass, COM (3, level frame),
+# inertia about the COM (3x3 row-major, level frame).
+D_H, D_G, D_ARM, D_LEVEL, D_LSIZE = 0, 1, 4, 7, 13
+N_DYN = D_LEVEL + 3 * D_LSIZE
+
+
+@njit(cache=True, nogil=True)
+def _kinematics(par: np.ndarray, q: np.ndarray, R: np.ndarray, X: np.ndarray, Z: np.ndarray, P: np.ndarray) -> None:
+    """Level rotations R (3,3,3), COM positions X (3,3), joint axes Z (3,3, rows) and platform
+    origin P (3,) in {O} at q (rad)."""
+    ca, sa = math.cos(q[0]), math.sin(q[0])
+    cb, sb = math.cos(q[1]), math.sin(q[1])
+    cg, sg = math.cos(q[2]), math.sin(q[2])
+    # R1 = Rx(a); R2 = R1 Ry(b); R3 = R2 Rz(g)
+    R[0, 0, 0], R[0, 0, 1], R[0, 0, 2] = 1.0, 0.0, 0.0
+    R[0, 1, 0], R[0, 1, 1], R[0, 1, 2] = 0.0, ca, -sa
+    R[0, 2, 0], R[0, 2, 1], R[0, 2, 2] = 0.0, sa, ca
+    for r in range(3):
+        x, y, z = R[0, r, 0], R[0, r, 1], R[0, r, 2]
+        R[1, r, 0], R[1, r, 1], R[1, r, 2] = x * cb - z * sb, y, x * sb + z * cb
+    for r in range(3):
+        x, y, z = R[1, r, 0], R[1, r, 1], R[1, r, 2]
+        R[2, r, 0], R[2, r, 1], R[2, r, 2] = x * cg + y * sg, -x * sg + y * cg, z
+    h = par[D_H]
+    for r in range(3):
+        P[r] = h * R[0, r, 2]
+        Z[0, r] = R[0, r, 0]  # X of {O}
+        Z[1, r] = R[0, r, 1]  # Y of the platform = R1 e_y
+        Z[2, r] = R[1, r, 2]  # forearm axis = R2 e_z
+    for k in range(3):
+        b = D_LEVEL + D_LSIZE * k
+        for r in range(3):
+            acc = 0.0 if k == 0 else P[r]
+            for c in range(3):
+                acc += R[k, r, c] * par[b + 1 + c]
+            X[k, r] = acc
+
+
+@njit(cache=True, nogil=True)
+def _jac_col(Z: np.ndarray, X: np.ndarray, P: np.ndarray, k: int, j: int, out: np.ndarray) -> None:
+    """Linear velocity of level k's COM per unit qd_j: z_j x (x_k - p_j), p_0 = O, p_1 = p_2 = P."""
+    r0, r1, r2 = X[k, 0], X[k, 1], X[k, 2]
+    if j > 0:
+        r0, r1, r2 = r0 - P[0], r1 - P[1], r2 - P[2]
+    out[0] = Z[j, 1] * r2 - Z[j, 2] * r1
+    out[1] = Z[j, 2] * r0 - Z[j, 0] * r2
+    out[2] = Z[j, 0] * r1 - Z[j, 1] * r0
+
+
+@njit(cache=True, nogil=True)
+def mass_into(par: np.ndarray, q: np.ndarray, M: np.ndarray) -> None:
+    """Joint-space inertia M(q) (3, 3, kg*m^2) of the rigid robot + arm, armature included."""
+    R = np.empty((3, 3, 3))
+    X = np.empty((3, 3))
+    Z = np.empty((3, 3))
+    P = np.empty(3)
+    J = np.empty((3, 3))
+    W = np.empty((3, 3))
+    _kinematics(par, q, R, X, Z, P)
+    for a in range(3):
+        for b in range(3):
+            M[a, b] = 0.0
+    for k in range(3):
+        base = D_LEVEL + D_LSIZE * k
+        m = par[base]
+        for j in range(k + 1):
+            _jac_col(Z, X, P, k, j, J[j])
+        # W[j] = R_k I_c R_k^T z_j (the rotational part)
+        for j in range(k + 1):
+            t0 = R[k, 0, 0] * Z[j, 0] + R[k, 1, 0] * Z[j, 1] + R[k, 2, 0] * Z[j, 2]
+            t1 = R[k, 0, 1] * Z[j, 0] + R[k, 1, 1] * Z[j, 1] + R[k, 2, 1] * Z[j, 2]
+            t2 = R[k, 0, 2] * Z[j, 0] + R[k, 1, 2] * Z[j, 1] + R[k, 2, 2] * Z[j, 2]
+            u0 = par[base + 4] * t0 + par[base + 5] * t1 + par[base + 6] * t2
+            u1 = par[base + 7] * t0 + par[base + 8] * t1 + par[base + 9] * t2
+            u2 = par[base + 10] * t0 + par[base + 11] * t1 + par[base + 12] * t2
+            for r in range(3):
+                W[j, r] = R[k, r, 0] * u0 + R[k, r, 1] * u1 + R[k, r, 2] * u2
+        for a in range(k + 1):
+            for b in range(a, k + 1):
+                v = m * (J[a, 0] * J[b, 0] + J[a, 1] * J[b, 1] + J[a, 2] * J[b, 2])
+                v += Z[a, 0] * W[b, 0] + Z[a, 1] * W[b, 1] + Z[a, 2] * W[b, 2]
+                M[a, b] += v
+    for a in range(3):
+        M[a, a] += par[D_ARM + a]
+        for b in range(a):
+            M[a, b] = M[b, a]
+
+
+@njit(cache=True, nogil=True)
+def gravity_into(par: np.ndarray, q: np.ndarray, G: np.ndarray) -> None:
+    """Gravity torque G(q) (3, N*m): the joint torques that hold the rigid robot + arm still."""
+    R = np.empty((3, 3, 3))
+    X = np.empty((3, 3))
+    Z = np.empty((3, 3))
+    P = np.empty(3)
+    J = np.empty(3)
+    _kinematics(par, q, R, X, Z, P)
+    for j in range(3):
+        acc = 0.0
+        for k in range(j, 3):
+            _jac_col(Z, X, P, k, j, J)
+            m = par[D_LEVEL + D_LSIZE * k]
+            acc -= m * (J[0] * par[D_G] + J[1] * par[D_G + 1] + J[2] * par[D_G + 2])
+        G[j] = acc
+
+
+_FD_STEP = 1e-5  # central-difference step for dM/dq, rad
+
+
+@njit(cache=True, nogil=True)
+def coriolis_into(par: np.ndarray, q: np.ndarray, qd: np.ndarray, C: np.ndarray) -> None:
+    """Coriolis/centrifugal matrix C(q, qd) (3, 3, N*m*s) from the Christoffel symbols of M,
+    ``C_kj = sum_i 1/2 (dM_kj/dq_i + dM_ki/dq_j - dM_ij/dq_k) qd_i``. dM/dq by central
+    differences (step 1e-5 rad); dM/dalpha = 0 exactly (M does not depend on the elbow angle)."""
+    D = np.zeros((3, 3, 3))
+    Mp = np.empty((3, 3))
+    Mm = np.empty((3, 3))
+    qq = np.empty(3)
+    for i in range(1, 3):
+        for r in range(3):
+            qq[r] = q[r]
+        qq[i] = q[i] + _FD_STEP
+        mass_into(par, qq, Mp)
+        qq[i] = q[i] - _FD_STEP
+        mass_into(par, qq, Mm)
+        for a in range(3):
+            for b in range(3):
+                D[i, a, b] = (Mp[a, b] - Mm[a, b]) / (2.0 * _FD_STEP)
+    for k in range(3):
+        for j in range(3):
+            acc = 0.0
+            for i in range(3):
+                acc += 0.5 * (D[i, k, j] + D[j, k, i] - D[k, i, j]) * qd[i]
+            C[k, j] = acc
+
+
+# Inertial parameters perturbed by nominal_model, per link: mass, first moment m*c (3),
+# principal inertia about the COM (3); then the armature (3).
+_LINK_PARAMS = ("mass", "mc_x", "mc_y", "mc_z", "I_xx", "I_yy", "I_zz")
+_LINK_NAMES = ("robot_elbow_link", "robot_platform", "robot_ring", "handle", "human_forearm", "human_hand")
+_LINK_LEVEL = (0, 1, 2, 2, 0, 2)
+
+
+def _inertial_vector(p: PlantParams) -> np.ndarray:
+    """Per link (``_LINK_NAMES``): m, m*c (3), I (3); then armature (3). SI."""
+    hm, hc, hi = _handle_link(p.geometry)
+    links = [(lk.mass_kg, np.asarray(lk.com_m), np.asarray(lk.inertia_kgm2)) for lk in p.robot_links]
+    links.append((hm, hc, hi))
+    for lk in (p.human_forearm, p.human_hand):
+        links.append((lk.mass_kg, np.asarray(lk.com_m), np.asarray(lk.inertia_kgm2)))
+    rows = [np.concatenate(([m], m * c, i)) for m, c, i in links]
+    return np.concatenate(rows + [p.armature_kgm2])
+
+
+def _pack_dynamics(p: PlantParams, theta: np.ndarray) -> np.ndarray:
+    """Composite per-level mass, COM and COM inertia (``D_*`` layout) from link parameters."""
+    g = p.geometry
+    pos_s, _ = _sensor_pose(g)
+    R_s = _rz(g.theta_rad)
+    par = np.zeros(N_DYN)
+    par[D_H] = g.h_m
+    par[D_G : D_G + 3] = g.gravity_o
+    par[D_ARM : D_ARM + 3] = theta[-3:]
+    mass = np.zeros(3)
+    first = np.zeros((3, 3))
+    inertia_o = np.zeros((3, 3, 3))  # about each level's origin, level frame
+    for i, level in enumerate(_LINK_LEVEL):
+        row = theta[7 * i : 7 * i + 7]
+        m, c, Ic = row[0], row[1:4] / row[0], np.diag(row[4:7])
+        if _LINK_NAMES[i] == "handle":  # sensor frame -> ring frame
+            c = pos_s + R_s @ c
+            Ic = R_s @ Ic @ R_s.T
+        mass[level] += m
+        first[level] += m * c
+        inertia_o[level] += Ic + m * (c @ c * np.eye(3) - np.outer(c, c))
+    for k in range(3):
+        m = mass[k]
+        c = first[k] / m
+        b = D_LEVEL + D_LSIZE * k
+        par[b] = m
+        par[b + 1 : b + 4] = c
+        par[b + 4 : b + 13] = (inertia_o[k] - m * (c @ c * np.eye(3) - np.outer(c, c))).ravel()
+    return par
+
+
+def _vec3_in(x: Any, name: str) -> np.ndarray:
+    a = np.asarray(x, dtype=np.float64)
+    if a.shape != (3,) or not np.all(np.isfinite(a)):
+        raise UserInputError(f"{name} must be a finite array of shape (3,), got {a.shape}")
+    return np.ascontiguousarray(a)
+
+
+class ArmDynamics:
+    """Rigid-cuff dynamics ``M(q) qdd + C(q, qd) qd + G(q) = tau`` of robot + arm (a
+    :class:`~ewrehab.control.types.DynamicsModel`).
+
+    ``theta`` are the inertial parameters it uses (``parameter_names``: per link m (kg), m*c
+    (kg*m), principal I (kg*m^2); then armature (kg*m^2)); ``scale`` = theta / true theta.
+    Friction, the cuff's compliance and the human joints' passive stiffness are not in it.
+    """
+
+    def __init__(self, params: PlantParams | None = None, scale: np.ndarray | None = None) -> None:
+        self.params = PlantParams() if params is None else params
+        true = _inertial_vector(self.params)
+        self.scale = np.ones_like(true) if scale is None else np.asarray(scale, dtype=float).copy()
+        if self.scale.shape != true.shape or not np.all(self.scale > 0):
+            raise UserInputError(f"scale must be {true.shape[0]} positive factors")
+        self.theta = true * self.scale
+        self._par = _pack_dynamics(self.params, self.theta)
+
+    parameter_names = tuple(f"{ln}.{pn}" for ln in _LINK_NAMES for pn in _LINK_PARAMS) + tuple(
+        f"armature.{j}" for j in JOINTS
+    )
+
+    def mass(self, q: np.ndarray) -> np.ndarray:
+        """M(q), (3, 3) kg*m^2; q (3,) rad."""
+        M = np.empty((3, 3))
+        if not _mass_checked(self._par, _arg3(q, "q"), M):
+            raise UserInputError("q must be finite")
+        return M
+
+    def coriolis(self, q: np.ndarray, qd: np.ndarray) -> np.ndarray:
+        """C(q, qd), (3, 3) N*m*s (Christoffel form, so dM/dt - 2C is skew-symmetric)."""
+        C = np.empty((3, 3))
+        if not _coriolis_checked(self._par, _arg3(q, "q"), _arg3(qd, "qd"), C):
+            raise UserInputError("q and qd must be finite")
+        return C
+
+    def gravity(self, q: np.ndarray) -> np.ndarray:
+        """G(q), (3,) N*m."""
+        G = np.empty(3)
+        if not _gravity_checked(self._par, _arg3(q, "q"), G):
+            raise UserInputError("q must be finite")
+        return G
+
+
+def _arg3(x: Any, name: str) -> np.ndarray:
+    """x as a (3,) float64 array (no copy when it already is one)."""
+    if type(x) is np.ndarray and x.dtype == np.float64 and x.shape == (3,):
+        return x
+    a = np.asarray(x, dtype=np.float64)
+    if a.shape != (3,):
+        raise UserInputError(f"{name} must have shape (3,), got {a.shape}")
+    return a
+
+
+@njit(cache=True, nogil=True)
+def _finite3(x: np.ndarray) -> bool:
+    return math.isfinite(x[0]) and math.isfinite(x[1]) and math.isfinite(x[2])
+
+
+@njit(cache=True, nogil=True)
+def _mass_checked(par: np.ndarray, q: np.ndarray, M: np.ndarray) -> bool:
+    if not _finite3(q):
+        return False
+    mass_into(par, q, M)
+    return True
+
+
+@njit(cache=True, nogil=True)
+def _coriolis_checked(par: np.ndarray, q: np.ndarray, qd: np.ndarray, C: np.ndarray) -> bool:
+    if not (_finite3(q) and _finite3(qd)):
+        return False
+    coriolis_into(par, q, qd, C)
+    return True
+
+
+@njit(cache=True, nogil=True)
+def _gravity_checked(par: np.ndarray, q: np.ndarray, G: np.ndarray) -> bool:
+    if not _finite3(q):
+        return False
+    gravity_into(par, q, G)
+    return True
+
+
+def true_model(params: PlantParams | None = None) -> ArmDynamics:
+    """The plant's own rigid-cuff dynamics (exact inertial parameters)."""
+    return ArmDynamics(params)
+
+
+def nominal_model(
+    error: float = 0.2,
+    seed: int | None = 0,
+    params: PlantParams | None = None,
+    mode: Literal["random", "scale"] = "random",
+) -> ArmDynamics:
+    """The controller's model: every inertial parameter of :func:`true_model` scaled.
+
+    ``mode="random"``: each factor drawn independently, uniform in [1 - error, 1 + error], from
+    ``numpy.random.default_rng(seed)`` (order of ``ArmDynamics.parameter_names``).
+    ``mode="scale"``: every factor is 1 + error (error may be negative), so M, C and G are all
+    exactly (1 + error) times the truth.
+    """
+    if not (isinstance(error, (int, float)) and math.isfinite(error)):
+        raise UserInputError(f"error must be a finite number, got {error!r}")
+    n = len(ArmDynamics.parameter_names)
+    if mode == "random":
+        if not 0.0 <= error < 1.0:
+            raise UserInputError(f"error must lie in [0, 1) for mode='random', got {error}")
+        if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+            raise UserInputError(f"seed must be a non-negative integer, got {seed!r}")
+        scale = 1.0 + np.random.default_rng(seed).uniform(-error, error, n)
+    elif mode == "scale":
+        if not -1.0 < error <= 10.0:
+            raise UserInputError(f"error must lie in (-1, 10] for mode='scale', got {error}")
+        scale = np.full(n, 1.0 + error)
+    else:
+        raise UserInputError(f"mode must be 'random' or 'scale', got {mode!r}")
+    return ArmDynamics(params, scale)
+
+
+# --- per-tick kernels ------------------------------------------------------------------------
+
+# Sensor/cuff parameter layout: cuff k (3), cuff b (3), noise sigma, resolution, then the
+# force_torque parameter vector (h, n, m, theta, bias (3), handle weight (3)).
+S_K, S_B, S_SIGMA, S_RES, S_FT = 0, 3, 6, 7, 8
+N_SPAR = S_FT + 10
+# Rows of the (7, 3) output block: q, qd, q_human, qd_human, tau_cuff, f_sensor, tau_motor_applied.
+O_Q, O_QD, O_QH, O_QDH, O_CUFF, O_F, O_TAU = range(7)
+_LSTSQ_RCOND = 3 * np.finfo(np.float64).eps  # numpy's default for a 3x3 system
+_SINGULAR_REL = 1e-10
+
+
+@njit(cache=True, nogil=True)
+def sensor_reading_into(
+    spar: np.ndarray, q: np.ndarray, tau: np.ndarray, w: np.ndarray, ws: np.ndarray, f: np.ndarray
+) -> None:
+    """Force-sensor reading f (3, N, sensor frame) at robot pose q (rad) under joint torques tau
+    (3, N*m) from the handle: the force at P' with T(q) f = tau (``sensor_force_for_torques``:
+    Cramer's rule where T is regular, numpy's least squares where it is singular), plus the
+    handle weight R_S^T m_h g, the bias, sigma * w (w: 3 standard normals) and quantisation.
+    ``ws`` (7, 3) is scratch."""
+    ft = spar[S_FT:]
+    T = ws[0:3]
+    RS = ws[3:6]
+    pose_into(ft, q, T, RS, ws[6])
+    c00 = T[1, 1] * T[2, 2] - T[1, 2] * T[2, 1]
+    c01 = T[1, 2] * T[2, 0] - T[1, 0] * T[2, 2]
+    c02 = T[1, 0] * T[2, 1] - T[1, 1] * T[2, 0]
+    det = T[0, 0] * c00 + T[0, 1] * c01 + T[0, 2] * c02
+    scale = 1.0
+    for r in range(3):
+        scale *= math.sqrt(T[r, 0] * T[r, 0] + T[r, 1] * T[r, 1] + T[r, 2] * T[r, 2])
+    if abs(det) > _SINGULAR_REL * scale:
+        c10 = T[0, 2] * T[2, 1] - T[0, 1] * T[2, 2]
+        c11 = T[0, 0] * T[2, 2] - T[0, 2] * T[2, 0]
+        c12 = T[0, 1] * T[2, 0] - T[0, 0] * T[2, 1]
+        c20 = T[0, 1] * T[1, 2] - T[0, 2] * T[1, 1]
+        c21 = T[0, 2] * T[1, 0] - T[0, 0] * T[1, 2]
+        c22 = T[0, 0] * T[1, 1] - T[0, 1] * T[1, 0]
+        f[0] = (c00 * tau[0] + c10 * tau[1] + c20 * tau[2]) / det
+        f[1] = (c01 * tau[0] + c11 * tau[1] + c21 * tau[2]) / det
+        f[2] = (c02 * tau[0] + c12 * tau[1] + c22 * tau[2]) / det
+    else:
+        sol = np.linalg.lstsq(np.ascontiguousarray(T), np.ascontiguousarray(tau), _LSTSQ_RCOND)[0]
+        for j in range(3):
+            f[j] = sol[j]
+    sigma, res = spar[S_SIGMA], spar[S_RES]
+    for j in range(3):
+        x = f[j] + ft[4 + j] + RS[0, j] * ft[7] + RS[1, j] * ft[8] + RS[2, j] * ft[9] + sigma * w[j]
+        if res > 0.0:
+            x = res * math.floor(x / res + 0.5)
+        f[j] = x
+
+
+@njit(cache=True, nogil=True)
+def _inputs_tick(
+    tm: np.ndarray, tmus: np.ndarray, td: np.ndarray, lim: np.ndarray,
+    ctrl: np.ndarray, qfrc: np.ndarray, out: np.ndarray,
+) -> bool:
+    """Saturate the motor command into ``ctrl`` and ``out[O_TAU]``; muscle torques onto the
+    human joints and the disturbance onto the robot joints (``qfrc``). False if not finite."""
+    for j in range(3):
+        if not (math.isfinite(tm[j]) and math.isfinite(tmus[j]) and math.isfinite(td[j])):
+            return False
+    for j in range(3):
+        u = min(max(tm[j], -lim[j]), lim[j])
+        ctrl[j] = u
+        out[O_TAU, j] = u
+        qfrc[j] = td[j]
+        qfrc[3 + j] = tmus[j]
+    return True
+
+
+@njit(cache=True, nogil=True)
+def _outputs_tick(
+    spar: np.ndarray, qpos: np.ndarray, qvel: np.ndarray, noise: np.ndarray, i: int, ws: np.ndarray, out: np.ndarray
+) -> bool:
+    """Joint states, cuff torque k dq + b dqd (dq = q_human - q_robot) and the sensor reading
+    (noise row ``noise[i]``) into ``out`` (rows ``O_*``). False if the state is not finite."""
+    for j in range(6):
+        if not (math.isfinite(qpos[j]) and math.isfinite(qvel[j])):
+            return False
+    for j in range(3):
+        out[O_Q, j] = qpos[j]
+        out[O_QD, j] = qvel[j]
+        out[O_QH, j] = qpos[3 + j]
+        out[O_QDH, j] = qvel[3 + j]
+        out[O_CUFF, j] = spar[S_K + j] * (qpos[3 + j] - qpos[j]) + spar[S_B + j] * (qvel[3 + j] - qvel[j])
+    sensor_reading_into(spar, out[O_Q], out[O_CUFF], noise[i], ws, out[O_F])
+    return True
+
+
+# --- the plant -------------------------------------------------------------------------------
+
+
+@dataclass(slots=True)
+class PlantOutput:
+    """One tick of the plant (SI): time ``t`` (s); robot ``q`` (rad), ``qd`` (rad/s); human arm
+    ``q_human``, ``qd_human``; ``tau_cuff`` (N*m) the torque the patient exerts on the robot
+    through the cuff; ``f_sensor`` (N) the raw force-sensor reading (sensor frame); and
+    ``tau_motor_applied`` (N*m) the motor torque after saturation."""
+
+    t: float
+    q: np.ndarray
+    qd: np.ndarray
+    q_human: np.ndarray
+    qd_human: np.ndarray
+    tau_cuff: np.ndarray
+    f_sensor: np.ndarray
+    tau_motor_applied: np.ndarray
+
+
+_NOISE_BLOCK = 4096
+#: Default start pose: elbow at the paper's -80 deg start, wrist and forearm neutral, rad.
+Q0_DEFAULT = np.array([math.radians(-80.0), 0.0, 0.0])
+
+
+class ArmPlant:
+    """The robot + patient arm + cuff + force sensor, stepped at the control rate.
+
+    ``step(tau_motor, tau_muscle, tau_dist=None)`` advances one tick ``dt`` (``n_substeps``
+    MuJoCo steps with the inputs held): ``tau_motor`` (3, N*m) joint torque command, saturated
+    at ``torque_limit_nm``; ``tau_muscle`` (3, N*m) the subject's muscle torques on the human
+    joints; ``tau_dist`` (3, N*m) an external disturbance on the robot joints. Sensor noise is
+    seeded by ``seed`` and restarts on :meth:`reset`. ``model`` / ``data`` are the MuJoCo objects.
+    """
+
+    def __init__(self, params: PlantParams | None = None, seed: int = 0) -> None:
+        if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+            raise UserInputError(f"seed must be a non-negative integer, got {seed!r}")
+        self.params = PlantParams() if params is None else params
+        self.seed = int(seed)
+        p = self.params
+        self.model = build_mjmodel(p)
+        self.data = mujoco.MjData(self.model)
+        self.dt = p.dt
+        self._nsub = p.n_substeps
+        self._lim = np.asarray(p.torque_limit_nm, dtype=float)
+        self._spar = np.zeros(N_SPAR)
+        self._spar[S_K : S_K + 3] = p.cuff_stiffness_nm_per_rad
+        self._spar[S_B : S_B + 3] = p.cuff_damping_nms
+        self._spar[S_SIGMA] = p.sensor_noise_n
+        self._spar[S_RES] = p.sensor_resolution_n
+        self._spar[S_FT:] = pack_params(p.geometry, np.asarray(p.sensor_bias_n, dtype=float))
+        self._range = p.joint_range_rad
+        # views of MjData (their memory is fixed for the data's lifetime)
+        d = self.data
+        self._qpos, self._qvel, self._ctrl, self._qfrc = d.qpos, d.qvel, d.ctrl, d.qfrc_applied
+        self._out = np.zeros((7, 3))
+        self._ws = np.zeros((7, 3))
+        self._zero3 = np.zeros(3)
+        self._noise = np.zeros((_NOISE_BLOCK, 3))
+        self._true: ArmDynamics | None = None
+        self.reset()
+
+    # -- state ------------------------------------------------------------------------------
+
+    def reset(self, q0: np.ndarray | None = None, q_human0: np.ndarray | None = None) -> PlantOutput:
+        """Start at robot angles q0 (3, rad; default elbow -80 deg, wrist and forearm 0) and
+        human angles q_human0 (default q0: cuff relaxed), at rest, t = 0, no inputs. Returns the
+        observation at t = 0."""
+        q = Q0_DEFAULT.copy() if q0 is None else _vec3_in(q0, "q0")
+        qh = q.copy() if q_human0 is None else _vec3_in(q_human0, "q_human0")
+        lo, hi = self._range[:, 0], self._range[:, 1]
+        if np.any(q < lo - 1e-12) or np.any(q > hi + 1e-12):
+            raise UserInputError(f"q0 {np.degrees(q).round(3).tolist()} deg lies outside the joint ranges")
+        mujoco.mj_resetData(self.model, self.data)
+        self._qpos[:3], self._qpos[3:] = q, qh
+        mujoco.mj_forward(self.model, self.data)
+        self._rng = np.random.Generator(np.random.PCG64(self.seed))
+        self._noise_i = _NOISE_BLOCK
+        self._tick = 0
+        self._out[:] = 0.0
+        return self.observe()
+
+    @property
+    def t(self) -> float:
+        """Simulated time, s (ticks * dt)."""
+        return self._tick * self.dt
+
+    def state(self) -> JointState:
+        """Robot joint state (copies): q (3,) rad, qd (3,) rad/s."""
+        return JointState(q=self._qpos[:3].copy(), qd=self._qvel[:3].copy())
+
+    def _noise_row(self) -> int:
+        if self._spar[S_SIGMA] == 0.0:
+            return 0
+        if self._noise_i == _NOISE_BLOCK:
+            self._rng.standard_normal(out=self._noise)
+            self._noise_i = 0
+        i = self._noise_i
+        self._noise_i = i + 1
+        return i
+
+    def _emit(self) -> PlantOutput:
+        if not _outputs_tick(self._spar, self._qpos, self._qvel, self._noise, self._noise_row(), self._ws, self._out):
+            raise FloatingPointError(f"plant state is not finite at t = {self.t:.4f} s (simulation diverged)")
+        b = self._out.copy()
+        return PlantOutput(self._tick * self.dt, b[0], b[1], b[2], b[3], b[4], b[5], b[6])
+
+    def observe(self) -> PlantOutput:
+        """The outputs at the current state without stepping (draws sensor noise)."""
+        return self._emit()
+
+    def step(self, tau_motor: np.ndarray, tau_muscle: np.ndarray, tau_dist: np.ndarray | None = None) -> PlantOutput:
+        """Advance one control tick with the inputs held (N*m, (3,) each); see the class doc."""
+        tm = tau_motor if type(tau_motor) is np.ndarray else np.asarray(tau_motor, dtype=np.float64)
+        tu = tau_muscle if type(tau_muscle) is np.ndarray else np.asarray(tau_muscle, dtype=np.float64)
+        if tau_dist is None:
+            td = self._zero3
+        else:
+            td = tau_dist if type(tau_dist) is np.ndarray else np.asarray(tau_dist, dtype=np.float64)
+        if tm.shape != (3,) or tu.shape != (3,) or td.shape != (3,):
+            raise UserInputError("tau_motor, tau_muscle and tau_dist must have shape (3,)")
+        if not _inputs_tick(tm, tu, td, self._lim, self._ctrl, self._qfrc, self._out):
+            raise UserInputError("tau_motor, tau_muscle and tau_dist must be finite")
+        mujoco.mj_step(self.model, self.data, self._nsub)
+        self._tick += 1
+        return self._emit()
+
+    # -- sensor and models -------------------------------------------------------------------
+
+    def sensor_reading(self, tau: np.ndarray, q: np.ndarray | None = None) -> np.ndarray:
+        """The raw sensor reading (3, N) when the handle transmits joint torques tau (3, N*m) at
+        robot pose q (rad; default the current pose), with the configured bias, noise and
+        quantisation. ``tau = 0`` is an unloaded handle (what a tare at rest sees)."""
+        qq = self._qpos[:3].copy() if q is None else _vec3_in(q, "q")
+        f = np.empty(3)
+        sensor_reading_into(self._spar, qq, _vec3_in(tau, "tau"), self._noise[self._noise_row()], self._ws, f)
+        return f
+
+    def true_model(self) -> ArmDynamics:
+        """Exact rigid-cuff dynamics of this plant (cached)."""
+        if self._true is None:
+            self._true = true_model(self.params)
+        return self._true
+
+    def nominal_model(
+        self, error: float = 0.2, seed: int | None = 0, mode: Literal["random", "scale"] = "random"
+    ) -> ArmDynamics:
+        """The controller's model with parametric error, see :func:`nominal_model`."""
+        return nominal_model(error, seed, self.params, mode)

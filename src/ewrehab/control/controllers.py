@@ -1,0 +1,253 @@
+"""Inner-loop tracking controllers of Fig 8: PD and the double-exponential sliding-mode
+controller DE-SMC (paper Eqs 19-25). The adaptive fuzzy PID is in :mod:`.fuzzy_pid`.
+
+Every controller satisfies :class:`~ewrehab.control.types.Controller` (``reset()``,
+``update(state, ref, dt) -> tau (3,) N*m``), has frozen pydantic parameters with per-joint gain
+vectors (elbow, wrist, radioulnar), and exposes its tunable gains uniformly for a PSO:
+``tunable()`` lists ``(name, lo, hi)``, ``get_gains()`` returns the flat vector in that order,
+``with_gains(v)`` a copy with new gains, ``from_vector(v, **fixed)`` builds one from scratch.
+The output torque is not saturated: saturation belongs to the plant.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Any, ClassVar
+
+import numpy as np
+from numba import njit
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, ValidationError, model_validator
+
+from ..errors import UserInputError
+from .types import JOINTS, DynamicsModel, JointState, Reference
+
+
+def _as_vec3(v: Any) -> Any:
+    """A number -> the same value for the three joints; a length-3 sequence -> a tuple."""
+    if isinstance(v, (int, float, np.floating, np.integer)) and not isinstance(v, bool):
+        return (float(v),) * 3
+    if isinstance(v, (list, tuple, np.ndarray)):
+        arr = np.asarray(v, dtype=np.float64).ravel()
+        if arr.shape != (3,):
+            raise ValueError(f"expected a number or 3 numbers (elbow, wrist, radioulnar), got {arr.size}")
+        return tuple(float(x) for x in arr)
+    return v
+
+
+_Pos = Annotated[float, Field(gt=0.0)]
+_NonNeg = Annotated[float, Field(ge=0.0)]
+#: Per-joint vector (elbow, wrist, radioulnar); a single number is broadcast to all three.
+Vec3 = Annotated[tuple[float, float, float], BeforeValidator(_as_vec3)]
+PosVec3 = Annotated[tuple[_Pos, _Pos, _Pos], BeforeValidator(_as_vec3)]
+NonNegVec3 = Annotated[tuple[_NonNeg, _NonNeg, _NonNeg], BeforeValidator(_as_vec3)]
+
+
+class ParamModel(BaseModel):
+    """Frozen pydantic model (no NaN/inf, no unknown fields); invalid values raise a one-line
+    :class:`UserInputError`."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
+
+    def __init__(self, **data: Any) -> None:
+        try:
+            super().__init__(**data)
+        except ValidationError as exc:
+            err = exc.errors()[0]
+            loc = ".".join(str(p) for p in err["loc"]) + ": " if err["loc"] else ""
+            raise UserInputError(f"invalid {type(self).__name__}: {loc}{err['msg']} (got {err.get('input')!r})") from None
+
+
+class GainParams(ParamModel):
+    """Parameters with tunable per-joint gain vectors.
+
+    ``TUNABLE`` names the gain fields in vector order; ``BOUNDS[field] = (lo, hi)`` is the
+    tuning range of every joint's entry. ``lo > 0`` everywhere, so a log-scaled search works;
+    ``hi`` is also enforced on construction (a sanity maximum).
+    """
+
+    TUNABLE: ClassVar[tuple[str, ...]] = ()
+    BOUNDS: ClassVar[dict[str, tuple[float, float]]] = {}
+
+    @model_validator(mode="after")
+    def _below_maximum(self) -> "GainParams":
+        for name, (_, hi) in self.BOUNDS.items():
+            vals = getattr(self, name)
+            if vals is not None and max(vals) > hi:
+                raise ValueError(f"{name} = {vals} exceeds the supported maximum {hi:g}")
+        return self
+
+    @classmethod
+    def tunable(cls) -> list[tuple[str, float, float]]:
+        """``(name, lo, hi)`` for every entry of the gain vector, e.g. ``("kp.elbow", 0.1, 1e4)``."""
+        return [(f"{f}.{j}", *cls.BOUNDS[f]) for f in cls.TUNABLE for j in JOINTS]
+
+    def to_vector(self) -> np.ndarray:
+        """The tunable gains as one flat vector, in :meth:`tunable` order."""
+        return np.concatenate([np.asarray(getattr(self, f), dtype=np.float64) for f in self.TUNABLE])
+
+    @classmethod
+    def vector_fields(cls, v: np.ndarray) -> dict[str, tuple[float, float, float]]:
+        """Split a flat gain vector into ``{field: (elbow, wrist, radioulnar)}``."""
+        arr = np.asarray(v, dtype=np.float64).ravel()
+        if arr.size != 3 * len(cls.TUNABLE):
+            raise UserInputError(f"{cls.__name__} gain vector needs {3 * len(cls.TUNABLE)} entries, got {arr.size}")
+        return {f: tuple(float(x) for x in arr[3 * i : 3 * i + 3]) for i, f in enumerate(cls.TUNABLE)}
+
+    def with_vector(self, v: np.ndarray) -> "GainParams":
+        """A validated copy with the tunable gains replaced by ``v``."""
+        return type(self)(**{**self.model_dump(), **self.vector_fields(v)})
+
+
+class TunableController:
+    """Shared gain-vector API; subclasses set ``Params`` and take ``(params, model)``."""
+
+    Params: ClassVar[type[GainParams]]
+
+    def __init__(self, params: GainParams | None, model: DynamicsModel | None) -> None:
+        self.params = self.Params() if params is None else params
+        if not isinstance(self.params, self.Params):
+            raise UserInputError(f"{type(self).__name__} needs {self.Params.__name__}, got {type(self.params).__name__}")
+        self.model = model
+
+    @classmethod
+    def tunable(cls) -> list[tuple[str, float, float]]:
+        """``(name, lo, hi)`` of each entry of the gain vector."""
+        return cls.Params.tunable()
+
+    def get_gains(self) -> np.ndarray:
+        """Flat vector of the tunable gains (order of :meth:`tunable`)."""
+        return self.params.to_vector()
+
+    def with_gains(self, v: np.ndarray) -> "TunableController":
+        """A fresh controller with gains ``v``, the same fixed parameters and model."""
+        return type(self)(self.params.with_vector(v), model=self.model)
+
+    @classmethod
+    def from_vector(cls, v: np.ndarray, model: DynamicsModel | None = None, **fixed: Any) -> "TunableController":
+        """Controller from a gain vector; ``fixed`` holds the non-tuned parameters."""
+        return cls(cls.Params(**fixed, **cls.Params.vector_fields(v)), model=model)
+
+
+def _vec(x: np.ndarray) -> np.ndarray:
+    return np.asarray(x, dtype=np.float64)
+
+
+# --------------------------------------------------------------------------------------- PD
+class PDParams(GainParams):
+    """PD gains per joint: ``kp`` N*m/rad, ``kd`` N*m*s/rad; optional gravity compensation."""
+
+    TUNABLE: ClassVar[tuple[str, ...]] = ("kp", "kd")
+    BOUNDS: ClassVar[dict[str, tuple[float, float]]] = {"kp": (0.1, 1e4), "kd": (1e-3, 500.0)}
+
+    kp: NonNegVec3 = (180.0, 9.0, 4.5)
+    kd: NonNegVec3 = (12.0, 0.6, 0.3)
+    #: add the nominal gravity G(q) at the measured q (needs a model)
+    gravity_compensation: bool = True
+
+
+class PD(TunableController):
+    """``tau = Kp e + Kd de (+ G(q))``, e = q_d - q, de = qd_d - qd (the reference velocity, no
+    numerical differentiation)."""
+
+    Params = PDParams
+
+    def __init__(self, params: PDParams | None = None, model: DynamicsModel | None = None) -> None:
+        super().__init__(params, model)
+        p = self.params
+        if p.gravity_compensation and model is None:
+            raise UserInputError("PD gravity compensation needs a model (pass model= or gravity_compensation=False)")
+        self._kp = np.array(p.kp)
+        self._kd = np.array(p.kd)
+        self._grav = p.gravity_compensation
+
+    def reset(self) -> None:
+        """PD has no internal state."""
+
+    def update(self, state: JointState, ref: Reference, dt: float) -> np.ndarray:
+        q = _vec(state.q)
+        tau = self._kp * (_vec(ref.q) - q) + self._kd * (_vec(ref.qd) - _vec(state.qd))
+        if self._grav:
+            tau += self.model.gravity(q)
+        return tau
+
+
+# ----------------------------------------------------------------------------------- DE-SMC
+class DESMCParams(GainParams):
+    """DE-SMC parameters (Eqs 19, 22, 25), per joint.
+
+    ``lam`` = Λ (1/s) of Eqs 19/22; ``omega`` = Ω (1/s) of Eq 19, ``None`` meaning Ω = Λ (then
+    θ̈_r = d/dt θ̇_r, which the Lyapunov argument of Eqs 26-30 needs); ``k1``, ``k2``, ``k3``
+    the reaching-law gains of Eq 25 in N*m/(rad/s)^alpha, N*m/(rad/s)^beta and N*m*s/rad;
+    ``alpha > 1`` and ``0 < beta < 1`` its exponents.
+    """
+
+    TUNABLE: ClassVar[tuple[str, ...]] = ("lam", "k1", "k2", "k3")
+    BOUNDS: ClassVar[dict[str, tuple[float, float]]] = {
+        "lam": (1.0, 500.0), "k1": (1e-4, 100.0), "k2": (1e-4, 100.0), "k3": (1e-3, 500.0)}
+
+    lam: PosVec3 = (40.0, 40.0, 40.0)
+    omega: PosVec3 | None = None
+    k1: NonNegVec3 = (0.5, 0.025, 0.0125)
+    k2: NonNegVec3 = (1.0, 0.05, 0.025)
+    k3: NonNegVec3 = (8.0, 0.4, 0.2)
+    alpha: float = Field(1.5, gt=1.0, le=5.0)
+    beta: float = Field(0.5, gt=0.0, lt=1.0)
+
+
+@njit(cache=True, nogil=True)
+def desmc_tick(par: np.ndarray, alpha: float, beta: float, M: np.ndarray, C: np.ndarray, G: np.ndarray,
+               q: np.ndarray, qd: np.ndarray, q_d: np.ndarray, qd_d: np.ndarray, qdd_d: np.ndarray,
+               s: np.ndarray, tau_c: np.ndarray, u: np.ndarray) -> None:
+    """Eqs 19, 22, 25, 23 for 3 joints; ``par`` (3, 5) rows = Λ, Ω, K1, K2, K3 per joint; writes
+    s (rad/s), τ_c and u (N*m) in place, with the nominal M̄, C̄ (at q, q̇) and Ḡ given."""
+    qd_r = np.empty(3)
+    qdd_r = np.empty(3)
+    for j in range(3):
+        e = q_d[j] - q[j]
+        ed = qd_d[j] - qd[j]
+        qd_r[j] = qd_d[j] + par[0, j] * e  # Eq 19
+        qdd_r[j] = qdd_d[j] + par[1, j] * ed  # Eq 19
+        s[j] = ed + par[0, j] * e  # Eq 22
+        a = abs(s[j])
+        sg = 1.0 if s[j] > 0.0 else (-1.0 if s[j] < 0.0 else 0.0)
+        tau_c[j] = sg * (par[2, j] * a**alpha + par[3, j] * a**beta) + par[4, j] * s[j]  # Eq 25
+    for i in range(3):  # Eq 23
+        acc = G[i] + tau_c[i]
+        for j in range(3):
+            acc += M[i, j] * qdd_r[j] + C[i, j] * qd_r[j]
+        u[i] = acc
+
+
+class DESMC(TunableController):
+    """Sliding-mode controller with the double exponential reaching law (Eqs 19-25).
+
+    ``u = M̄(q) θ̈_r + C̄(q, q̇) θ̇_r + Ḡ(q) + τ_c`` with the nominal ``model``, θ̇_r, θ̈_r from
+    Eq 19, s = θ̇_r − q̇ = ė + Λe (Eq 22) and τ_c from Eq 25. The sign of τ_c is the printed one
+    (docs/control.md derives it). After each update ``last_s`` and ``last_tau_c`` hold s and τ_c.
+    """
+
+    Params = DESMCParams
+
+    def __init__(self, params: DESMCParams | None = None, model: DynamicsModel | None = None) -> None:
+        super().__init__(params, model)
+        if model is None:
+            raise UserInputError("DE-SMC needs a nominal dynamics model (model=)")
+        p = self.params
+        self._par = np.ascontiguousarray([p.lam, p.lam if p.omega is None else p.omega, p.k1, p.k2, p.k3],
+                                         dtype=np.float64)
+        self._alpha, self._beta = float(p.alpha), float(p.beta)
+        self.reset()
+
+    def reset(self) -> None:
+        """DE-SMC is memoryless; clears the diagnostics."""
+        self.last_s = np.zeros(3)
+        self.last_tau_c = np.zeros(3)
+
+    def update(self, state: JointState, ref: Reference, dt: float) -> np.ndarray:
+        q, qd = _vec(state.q), _vec(state.qd)
+        m = self.model
+        s, tau_c, u = np.empty(3), np.empty(3), np.empty(3)
+        desmc_tick(self._par, self._alpha, self._beta, _vec(m.mass(q)), _vec(m.coriolis(q, qd)), _vec(m.gravity(q)),
+                   q, qd, _vec(ref.q), _vec(ref.qd), _vec(ref.qdd), s, tau_c, u)
+        self.last_s = s
+        self.last_tau_c = tau_c
+        return u

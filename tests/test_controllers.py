@@ -1,0 +1,172 @@
+import numpy as np
+import pytest
+from scipy.interpolate import RegularGridInterpolator
+
+from ewrehab.control.controllers import DESMC, PD, DESMCParams, PDParams
+from ewrehab.control.fuzzy_pid import AFPID, CLASSIC_RULES, AFPIDParams, fuzzy_infer
+from ewrehab.control.rigid import RigidArm, simulate, sine_reference
+from ewrehab.control.types import JointState, Reference
+from ewrehab.errors import UserInputError
+
+DT = 1e-3
+
+
+class ConstModel:
+    """Constant M, C, G: makes hand computation of the control laws easy."""
+
+    M = np.array([[2.0, 0.5, 0.0], [0.5, 1.0, 0.0], [0.0, 0.0, 0.5]])
+    C = np.diag([0.1, 0.2, 0.0])
+    G = np.array([1.0, 2.0, 0.0])
+
+    def mass(self, q):
+        return self.M.copy()
+
+    def coriolis(self, q, qd):
+        return self.C.copy()
+
+    def gravity(self, q):
+        return self.G.copy()
+
+
+STATE = JointState(np.zeros(3), np.zeros(3))
+REF = Reference(np.array([0.1, -0.05, 0.0]), np.array([0.05, 0.0, -0.25]), np.array([1.0, 0.0, 0.0]))
+
+
+def test_pd_law_by_hand():
+    pd = PD(PDParams(kp=(10.0, 20.0, 30.0), kd=(1.0, 2.0, 3.0)), model=ConstModel())
+    # e = (0.1, -0.05, 0), de = (0.05, 0, -0.25): tau = kp e + kd de + G
+    np.testing.assert_allclose(pd.update(STATE, REF, DT), [1.0 + 0.05 + 1.0, -1.0 + 0.0 + 2.0, 0.0 - 0.75 + 0.0])
+    pd0 = PD(PDParams(kp=(10.0, 20.0, 30.0), kd=(1.0, 2.0, 3.0), gravity_compensation=False))
+    np.testing.assert_allclose(pd0.update(STATE, REF, DT), [1.05, -1.0, -0.75])
+    with pytest.raises(UserInputError):
+        PD()  # gravity compensation is on by default and needs a model
+
+
+def test_desmc_law_by_hand():
+    p = DESMCParams(lam=(2.0, 1.0, 1.0), k1=1.0, k2=1.0, k3=2.0, alpha=2.0, beta=0.5)
+    c = DESMC(p, model=ConstModel())
+    u = c.update(STATE, REF, DT)
+    # s = de + lam e = (0.25, -0.05, -0.25) (Eq 22); qd_r = s here (qd = 0);
+    # qdd_r = qdd_d + omega de = (1.1, 0, -0.25) (Eq 19, omega = lam)
+    np.testing.assert_allclose(c.last_s, [0.25, -0.05, -0.25])
+    # tau_c = |s|^2 sgn s + |s|^0.5 sgn s + 2 s (Eq 25)
+    tc = [0.0625 + 0.5 + 0.5, -(0.0025 + np.sqrt(0.05) + 0.1), -1.0625]
+    np.testing.assert_allclose(c.last_tau_c, tc)
+    # u = M qdd_r + C qd_r + G + tau_c (Eq 23)
+    np.testing.assert_allclose(u, [2.2 + 0.025 + 1.0 + tc[0], 0.55 - 0.01 + 2.0 + tc[1], -0.125 + tc[2]], rtol=1e-14)
+    # Omega != Lambda only changes qdd_r = qdd_d + Omega de
+    c2 = DESMC(p.model_copy(update={"omega": (10.0, 10.0, 10.0)}), model=ConstModel())
+    assert c2.update(STATE, REF, DT)[0] == pytest.approx(2.0 * 1.5 + 0.5 * 0.0 + 0.025 + 1.0 + tc[0])
+    # on the sliding surface the reaching term vanishes and u is the model-based feedforward
+    on = Reference(np.zeros(3), np.zeros(3), np.array([1.0, 0.0, 0.0]))
+    np.testing.assert_array_equal(c.update(STATE, on, DT), [2.0 + 1.0, 0.5 + 2.0, 0.0])
+    assert np.all(c.last_tau_c == 0.0)
+
+
+def test_afpid_rules_memberships_and_law_by_hand():
+    # rule (E, EC) = (PS, ZO): dKp = NS, dKi = PS, dKd = ZO (classic tables)
+    out, mu_e, mu_ec = np.empty(3), np.empty(7), np.empty(7)
+    fuzzy_infer(CLASSIC_RULES, 1 / 3, 0.0, mu_e, mu_ec, out)
+    np.testing.assert_allclose(out, [-1 / 3, 1 / 3, 0.0], atol=1e-15)
+    # halfway PS-PM and NS-ZO: four rules at weight 1/4 each
+    fuzzy_infer(CLASSIC_RULES, 0.5, -1 / 6, mu_e, mu_ec, out)
+    np.testing.assert_allclose(mu_e, [0, 0, 0, 0, 0.5, 0.5, 0], atol=1e-15)
+    np.testing.assert_allclose(out, [(0 - 1 / 3 - 1 / 3 - 2 / 3) / 4, (0 + 1 + 1 + 1) / 12, (0 + 0 + 1 + 1) / 12],
+                               atol=1e-15)
+    # corners of the published table
+    assert CLASSIC_RULES[0, 0, 0] == 1.0 and CLASSIC_RULES[0, 6, 6] == -1.0 and CLASSIC_RULES[2, 0, 2] == -1.0
+    # product inference + weighted average == bilinear interpolation of the table
+    grid = np.linspace(-1, 1, 7)
+    rng = np.random.default_rng(0)
+    for k in range(3):
+        interp = RegularGridInterpolator((grid, grid), CLASSIC_RULES[k])
+        for E, EC in rng.uniform(-1.2, 1.2, (50, 2)):
+            fuzzy_infer(CLASSIC_RULES, E, EC, mu_e, mu_ec, out)
+            assert out[k] == pytest.approx(interp([np.clip(E, -1, 1), np.clip(EC, -1, 1)])[0], abs=1e-13)
+
+    p = AFPIDParams(kp0=100.0, ki0=40.0, kd0=5.0, ke=10.0, kec=1.0, sp=30.0, si=8.0, sd=6.0,
+                    gravity_compensation=False)
+    c = AFPID(p)
+    ref = Reference(np.array([0.05, 0.05, 0.05]), np.full(3, -1 / 6), np.zeros(3))  # E = 0.5, EC = -1/6
+    tau = c.update(STATE, ref, DT)
+    kp, ki, kd = 100.0 - 30.0 / 3, 40.0 + 8.0 * 0.25, 5.0 + 6.0 / 6
+    np.testing.assert_allclose(c.last_gains, np.array([[kp] * 3, [ki] * 3, [kd] * 3]))
+    np.testing.assert_allclose(tau, kp * 0.05 + ki * 0.05 * DT + kd * (-1 / 6))
+
+
+def test_afpid_anti_windup():
+    p = AFPIDParams(kp0=1.0, ki0=1000.0, kd0=0.1, sp=0.0, si=0.0, sd=0.0, i_max_nm=(0.5, 0.5, 0.5),
+                    tau_limit_nm=(10.0, 0.3, 10.0), gravity_compensation=False)
+    c = AFPID(p)
+    ref = Reference(np.full(3, 0.1), np.zeros(3), np.zeros(3))
+    for _ in range(2000):
+        tau = c.update(STATE, ref, DT)
+    # elbow, radioulnar: the integral torque stops at i_max; wrist: integration holds once |u| >= 0.3
+    np.testing.assert_allclose(c.z[[0, 2]], 0.5)
+    assert 0.3 - 1.0 * 0.1 <= c.z[1] <= 0.3 - 0.1 + 1000 * 0.1 * DT
+    assert tau[1] < 0.3 + 1000 * 0.1 * DT
+    # the error turns: the integral unwinds on the first sample
+    z = c.z.copy()
+    c.update(STATE, Reference(np.full(3, -0.1), np.zeros(3), np.zeros(3)), DT)
+    np.testing.assert_allclose(z - c.z, 1000 * 0.1 * DT)
+    c.reset()
+    assert np.all(c.z == 0.0)
+
+
+@pytest.mark.parametrize("cls", [PD, DESMC, AFPID])
+def test_uniform_gain_vector_api(cls):
+    model = RigidArm()
+    c = cls(model=model)
+    names = [n for n, _, _ in cls.tunable()]
+    v = c.get_gains()
+    assert len(names) == len(set(names)) == len(v) == 3 * len(cls.Params.TUNABLE)
+    assert names[0].endswith(".elbow") and names[2].endswith(".radioulnar")
+    lo = np.array([b[1] for b in cls.tunable()])
+    hi = np.array([b[2] for b in cls.tunable()])
+    assert np.all(lo > 0) and np.all(lo <= v) and np.all(v <= hi)  # defaults inside the tuning box
+    st = JointState(np.array([-1.0, 0.1, 0.2]), np.array([0.1, -0.2, 0.3]))
+    ref = Reference(np.array([-0.9, 0.0, 0.25]), np.array([0.2, 0.1, 0.0]), np.array([1.0, -1.0, 0.5]))
+    np.testing.assert_array_equal(c.with_gains(v).update(st, ref, DT), cls(model=model).update(st, ref, DT))
+    np.testing.assert_array_equal(cls.from_vector(v, model=model).update(st, ref, DT), c.update(st, ref, DT))
+    for corner in (lo, hi):
+        np.testing.assert_array_equal(c.with_gains(corner).get_gains(), corner)
+    with pytest.raises(UserInputError):
+        c.with_gains(hi * 1.01)
+    with pytest.raises(UserInputError):
+        c.with_gains(v[:-1])
+
+
+def test_invalid_parameters_raise_user_input_error():
+    for bad in (dict(alpha=1.0), dict(beta=1.0), dict(beta=0.0), dict(lam=0.0), dict(k3=-1.0), dict(k1=(1.0, 2.0))):
+        with pytest.raises(UserInputError):
+            DESMCParams(**bad)
+    with pytest.raises(UserInputError):
+        PDParams(kp=-1.0)
+    with pytest.raises(UserInputError):
+        AFPIDParams(ke=0.0)
+    with pytest.raises(UserInputError):
+        DESMC()  # needs a nominal model
+    with pytest.raises(UserInputError):
+        AFPID(AFPIDParams(gravity_compensation=False), rules=np.zeros((3, 7, 6)))
+
+
+TRUTH = RigidArm()
+NOMINAL = TRUTH.scaled([1.2, 0.8, 1.2, 0.8, 1.2, 0.8, 1.2, 0.8])  # every parameter 20 % off
+SINE = sine_reference([-1.0, 0.0, 0.0], [0.4, 0.3, 0.5], [0.5, 0.5, 0.5])
+
+
+def track(ctrl):
+    r = simulate(TRUTH, ctrl, SINE, 3.0, q0=SINE(0.0).q + [0.01, -0.01, 0.01])
+    err = np.degrees(np.abs(r["q_d"] - r["q"]))[r["t"] >= 1.0]
+    return err.max(axis=0), err.mean(axis=0)
+
+
+def test_every_controller_tracks_a_sine_on_the_rigid_model_at_1khz():
+    # nominal model 20 % off; measured max errors (deg): PD 0.31/0.37/0.31, AF-PID 0.15/0.19/0.19,
+    # DE-SMC 0.041/0.028/0.016
+    res = {c.__name__: track(c(model=NOMINAL)) for c in (PD, AFPID, DESMC)}
+    assert np.all(res["PD"][0] < 0.45)
+    assert np.all(res["AFPID"][0] < 0.25)
+    assert np.all(res["DESMC"][0] < 0.06)
+    # the ordering of Table 2: DE-SMC < AF-PID < PD in mean absolute error, every joint
+    assert np.all(res["DESMC"][1] < res["AFPID"][1]) and np.all(res["AFPID"][1] < res["PD"][1])

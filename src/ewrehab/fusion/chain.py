@@ -376,3 +376,24 @@ class IntentionChain:
                 "f_emg": slice(o, o + m), "f_measured": slice(o + m, o + 2 * m),
                 "fused": slice(o + 2 * m, o + 3 * m), "intent": slice(o + 3 * m, o + 4 * m),
                 "lever": slice(o + 4 * m, o + 5 * m)}
+
+
+JOINT_CHANNELS = {0: 0, 1: 1, 2: 2}  # joint index -> fused channel of :func:`robot_chain`
+
+
+def robot_chain(config: ChainConfig, geometry: HandleGeometry, biceps: QuadraticForceModel | None = None,
+                supinator: QuadraticForceModel | None = None,
+                pronator: QuadraticForceModel | None = None) -> IntentionChain:
+    """The robot's three fused channels on sEMG (biceps, pronator teres, supinator):
+
+    elbow from the biceps (torque / pose-dependent lever), wrist from the measurement alone
+    (torque / m), radioulnar from supinator (+) and pronator teres (-) (torque / n). A channel
+    whose models are not given passes its measurement unchanged.
+    """
+    elbow = [(0, biceps)] if biceps is not None else []
+    ru = [(e, m) for e, m in ((2, supinator), (1, pronator)) if m is not None]
+    return IntentionChain(config, [
+        FusedChannel("elbow", elbow, torque_row=0, lever_m=0.0, bidirectional=True),
+        FusedChannel("wrist", [], torque_row=1, lever_m=geometry.m_m, bidirectional=True),
+        FusedChannel("radioulnar", ru, torque_row=2, lever_m=geometry.n_m, bidirectional=True),
+    ], n_emg=3, geometry=geometry)

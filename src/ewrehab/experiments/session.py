@@ -1,0 +1,82 @@
+"""Closed-loop simulated session: the virtual subject and the MuJoCo plant around the same
+:class:`~ewrehab.control.loop.CompliantLoop` the robot runs. One tick: read the plant's sensors
+and the subject's sEMG, run the loop, apply the motor torque and the subject's muscle torque.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..control.loop import CompliantLoop
+from ..control.types import JointState, Reference
+
+# subject(qd) -> (emg (k,) V, muscle torque (3,) N*m, intended direction of the current pulse)
+SubjectStep = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray, int]]
+
+
+@dataclass
+class SessionLog:
+    """Per-tick record (n rows): SI units, joint order (elbow, wrist, radioulnar)."""
+
+    t: np.ndarray
+    q: np.ndarray
+    qd: np.ndarray
+    q_ref: np.ndarray
+    qd_ref: np.ndarray
+    tau_motor: np.ndarray
+    tau_h: np.ndarray
+    fused_n: np.ndarray
+    measured_n: np.ndarray
+    tau_cuff: np.ndarray
+    tau_muscle: np.ndarray
+    intent_dir: np.ndarray
+    emg: np.ndarray
+
+
+def run_session(loop: CompliantLoop, plant, n_ticks: int, q0: np.ndarray, n_emg: int = 3,
+                subject: SubjectStep | None = None, disturbance: np.ndarray | None = None,
+                tare_ticks: int = 0, progress: Callable[[int], None] | None = None) -> SessionLog:
+    """Run ``n_ticks`` control periods from rest at ``q0`` (rad); ``disturbance`` (n, 3) N*m on the robot.
+
+    With ``tare_ticks`` the robot first holds ``q0`` for that many ticks with the patient at
+    rest (the subject's lead-in), and the loop is tared on those samples before the session.
+    """
+    dt = plant.dt
+    plant.reset(q0)
+    loop.reset(q0)
+    out = plant.step(np.zeros(3), np.zeros(3))
+    if tare_ticks > 0:
+        hold = Reference(np.asarray(q0, dtype=np.float64), np.zeros(3), np.zeros(3))
+        rest = {"emg": np.zeros((tare_ticks, n_emg)), "f": np.zeros((tare_ticks, 3)), "q": np.zeros((tare_ticks, 3))}
+        for i in range(tare_ticks):
+            emg, tau_mus = (subject(out.qd)[:2] if subject is not None else (np.zeros(n_emg), np.zeros(3)))
+            rest["emg"][i], rest["f"][i], rest["q"][i] = emg, out.f_sensor, out.q
+            out = plant.step(loop.controller.update(JointState(out.q, out.qd), hold, dt), tau_mus)
+        loop.tare(rest["emg"] if subject is not None else None, rest["f"], rest["q"])
+        loop.reset(out.q)
+    rows = {k: np.zeros((n_ticks, 3)) for k in ("q", "qd", "q_ref", "qd_ref", "tau_motor", "tau_h", "fused_n",
+                                                  "measured_n", "tau_cuff", "tau_muscle")}
+    intent = np.zeros(n_ticks, dtype=np.int64)
+    emg_log = np.zeros((n_ticks, n_emg))
+    zeros_emg = np.zeros(n_emg)
+    tau_mus = np.zeros(3)
+    for i in range(n_ticks):
+        if subject is not None:
+            emg, tau_mus, intent[i] = subject(out.qd)
+            emg_log[i] = emg
+        else:
+            emg = zeros_emg
+        tau = loop.tick(emg, out.f_sensor, out.q, out.qd, dt)
+        dist = None if disturbance is None else disturbance[i]
+        rows["q"][i], rows["qd"][i] = out.q, out.qd
+        rows["q_ref"][i], rows["qd_ref"][i] = loop.ref.q, loop.ref.qd
+        rows["tau_h"][i], rows["fused_n"][i], rows["measured_n"][i] = loop.tau_h, loop.fused, loop.measured
+        rows["tau_cuff"][i], rows["tau_muscle"][i] = out.tau_cuff, tau_mus
+        out = plant.step(tau, tau_mus, dist)
+        rows["tau_motor"][i] = out.tau_motor_applied
+        if progress is not None and (i + 1) % 1000 == 0:
+            progress(1000)
+    return SessionLog(t=np.arange(n_ticks) * dt, intent_dir=intent, emg=emg_log, **rows)

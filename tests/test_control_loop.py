@@ -1,0 +1,69 @@
+"""The compliant loop around the MuJoCo plant: deadband, tare, tracking, delays."""
+import numpy as np
+import pytest
+
+from ewrehab.control.admittance import AdmittanceFilter, AdmittanceParams
+from ewrehab.control.controllers import PD
+from ewrehab.control.loop import CompliantLoop, TrajectorySource, deadband_torque
+from ewrehab.control.plant import ArmPlant, PlantParams
+from ewrehab.experiments.compliance import motion_delays
+from ewrehab.experiments.session import SessionLog, run_session
+from ewrehab.experiments.trajectories import minimum_jerk_sequence, reference_signal
+from ewrehab.fusion.chain import JOINT_CHANNELS, ChainConfig, robot_chain
+
+Q0 = np.radians([-62.5, 0.0, 0.0])
+
+
+def test_deadband_is_continuous_and_signed():
+    f = np.array([1.9, 2.5, -3.0, -2.0])
+    lever = np.array([0.3, 0.3, 0.1, 0.1])
+    np.testing.assert_allclose(deadband_torque(f, lever, 2.0), [0.0, 0.15, -0.1, 0.0])
+
+
+def test_test_signals_and_minimum_jerk_are_consistent():
+    for kind in ("pulse", "triangle", "sine"):
+        q, qd, _ = reference_signal(kind, 4.0, 1000.0, Q0, np.radians([10.0, 5.0, 10.0]))
+        assert q.shape == (4000, 3)
+        np.testing.assert_allclose(np.degrees(q.max(0) - Q0), [10, 5, 10], atol=0.05)
+        num = np.gradient(q[:, 0], 1e-3)
+        assert np.median(np.abs(num - qd[:, 0])) < 1e-3
+    q, qd, qdd = minimum_jerk_sequence(5.0, 1000.0, Q0, Q0 - 0.3, Q0 + 0.3, seed=1)
+    np.testing.assert_allclose(np.gradient(q, 1e-3, axis=0)[5:-5], qd[5:-5], atol=0.02)
+    assert np.all(q >= Q0 - 0.3 - 1e-9) and np.all(q <= Q0 + 0.3 + 1e-9)
+
+
+@pytest.fixture(scope="module")
+def plant():
+    return ArmPlant(PlantParams(), seed=0)
+
+
+def test_tare_zeroes_the_resting_arm_and_admittance_holds_still(plant):
+    chain = robot_chain(ChainConfig(gain=1.0), plant.params.geometry)
+    loop = CompliantLoop(chain, AdmittanceFilter(AdmittanceParams(), Q0), PD(model=plant.nominal_model(seed=0)),
+                         JOINT_CHANNELS)
+    log = run_session(loop, plant, 1500, Q0, tare_ticks=500)
+    assert np.max(np.abs(log.measured_n[-500:])) < 1.0  # the arm's weight is tared away
+    assert np.max(np.abs(log.tau_h)) == 0.0  # nothing crosses the 2 N deadband
+    assert np.max(np.abs(np.degrees(log.q[-1] - Q0))) < 0.5
+
+
+def test_pd_tracks_a_sine_on_the_plant(plant):
+    q, qd, qdd = reference_signal("sine", 3.0, 1000.0, Q0, np.radians([10.0, 5.0, 10.0]))
+    loop = CompliantLoop(robot_chain(ChainConfig(), plant.params.geometry), TrajectorySource(q, qd, qdd),
+                         PD(model=plant.nominal_model(seed=0)), joint_channels={})
+    log = run_session(loop, plant, len(q), q[0])
+    err = np.degrees(np.abs(log.q_ref - log.q))[500:]
+    assert np.all(err.max(0) < 5.0) and np.all(err.mean(0) < 2.0)
+    np.testing.assert_array_equal(log.q_ref, q)
+
+
+def test_motion_delays_from_drive_onset_to_velocity_onset():
+    fs = 1000.0
+    t = np.arange(5000) / fs
+    qd = np.zeros((5000, 3))
+    qd[(t >= 1.25) & (t < 1.8), 0] = 1.0   # +1 pulse at 1.0 s, motion 250 ms later
+    qd[(t >= 3.1) & (t < 3.6), 0] = -1.0   # -1 pulse at 3.0 s, motion 100 ms later
+    z = np.zeros((5000, 3))
+    log = SessionLog(t, z, qd, z, z, z, z, z, z, z, z, np.zeros(5000, dtype=int), z)
+    d = motion_delays(log, 0, [(1.0, 1.7, 1), (3.0, 3.6, -1), (4.9, 5.2, 1)], fs)
+    assert d == [(1, 0.25), (-1, 0.1)]  # the last pulse runs past the log and is dropped

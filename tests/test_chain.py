@@ -4,7 +4,7 @@ import pytest
 
 from ewrehab.fusion.chain import ChainConfig, FusedChannel, IntentionChain
 from ewrehab.fusion.intention import detect_intention
-from ewrehab.fusion.kalman import KalmanFusion, fuse_forces
+from ewrehab.fusion.kalman import KalmanFusion, kalman_tick
 from ewrehab.sensing.emg_filter import filter_emg
 from ewrehab.sensing.emg_force import QuadraticForceModel
 from ewrehab.sensing.envelope import sliding_rms
@@ -41,10 +41,15 @@ def test_chain_equals_stages_in_sequence(rec):
     lever = np.array([elbow_lever_m(q, rec.geometry) for q in rec.q])
     np.testing.assert_allclose(out.f_measured[:, 0], tau[:, 0] / lever, rtol=1e-12, atol=1e-12)
     kf = KalmanFusion(fs, gain=0.4)  # from rest, as the chain starts
-    fused = kf.process_block(out.f_emg, out.f_measured)[:, 0]
+    st = kf.state[0].copy()
+    fused, prev = np.empty(len(out.fused)), 0.0
+    for i, (fe, fm) in enumerate(zip(out.f_emg[:, 0], out.f_measured[:, 0])):
+        # the biceps only pulls: a clearly negative (extension, < -1 N) measurement is taken as it is
+        fused[i] = kalman_tick(st, kf.q, kf.r if fm >= -1.0 else 0.0, fe - prev, fm)
+        prev = fe
     np.testing.assert_allclose(out.fused[:, 0], fused, rtol=1e-12, atol=1e-12)
-    tail = slice(len(fused) // 2, None)  # the batch form, started at the first sample, agrees once settled
-    np.testing.assert_allclose(fuse_forces(out.f_emg[:, 0], out.f_measured[:, 0], fs, gain=0.4)[tail], fused[tail], atol=1e-9)
+    pos = out.f_measured[:, 0] > 2.0
+    assert np.mean(np.abs(out.fused[pos, 0] - out.f_measured[pos, 0])) > 0.05  # fused where the biceps speaks
     intent, events = detect_intention(out.fused[:, 0], fs)
     np.testing.assert_array_equal(out.intent[:, 0], intent)
     assert [(e.kind, round(e.time_s, 9)) for e in chain.events[0]] == [(e.kind, round(e.time_s, 9)) for e in events]
@@ -93,3 +98,16 @@ def test_channel_without_semg_passes_the_measurement_and_reports_levers(rec):
     lever = np.array([elbow_lever_m(q, rec.geometry) for q in rec.q[:2000]])
     np.testing.assert_allclose(out.lever[:, 0], lever, rtol=1e-12)
     assert not np.array_equal(out.fused[:, 0], out.f_measured[:, 0])
+
+
+def test_force_in_a_direction_no_muscle_produces_is_passed_unchanged():
+    rng = np.random.default_rng(2)
+    n = 4000
+    force = 6 * np.sin(2 * np.pi * np.arange(n) / 1000.0)  # flexion and extension
+    emg = rng.normal(0, 1e-4, (n, 1)) * (1 + (force > 0))[:, None]
+    chain = IntentionChain(ChainConfig(gain=0.4), [FusedChannel("elbow", [(0, _model())])], n_emg=1)
+    out = chain.process_block(emg, f_measured=force.reshape(-1, 1))
+    ext = force < -1.0  # beyond half the 2 N threshold, in extension: the biceps has nothing to say
+    np.testing.assert_array_equal(out.fused[ext, 0], force[ext])
+    flex = force > 1.0
+    assert np.mean(np.abs(out.fused[flex, 0] - force[flex])) > 0.05

@@ -63,7 +63,10 @@ class FusedChannel:
     signs its contribution. ``torque_row`` picks elbow (0), wrist (1) or radioulnar (2);
     ``lever_m`` divides that torque into a handle force, 0 meaning the pose-dependent elbow lever.
     ``gain`` overrides the chain's Kalman gain for this channel; a channel with no sEMG terms
-    defaults to 1 (nothing to fuse: the measurement passes unchanged).
+    defaults to 1 (nothing to fuse: the measurement passes unchanged). A measured force beyond
+    half the intention threshold in a direction that none of the channel's muscles produces is
+    also passed unchanged (K = 1 for that sample): the biceps cannot tell the filter anything
+    about elbow extension.
     """
 
     name: str
@@ -74,9 +77,17 @@ class FusedChannel:
     gain: float | None = None
 
 
+def _cover(ch: FusedChannel) -> int:
+    """Bit 0: a muscle of the channel produces positive force; bit 1: negative."""
+    bits = 0
+    for _, model in ch.terms:
+        bits |= 1 if model.direction > 0 else 2
+    return bits
+
+
 @njit(cache=True, nogil=True)
 def chain_tick(sos, zi, rms_buf, rms_st, seg_on, seg_par, seg_buf, seg_mast, seg_st,
-               coef, term_emg, term_ch, term_sign, term_floor, ft_par, ch_row, ch_lever,
+               coef, term_emg, term_ch, term_sign, term_floor, ft_par, ch_row, ch_lever, ch_cover,
                kf_q, kf_r, kf_st, f_prev, int_par, int_st, ev,
                emg, f_sensor, q, f_meas_in, use_sensor, out):
     """One sample through the whole chain; all state arrays are updated in place.
@@ -121,7 +132,11 @@ def chain_tick(sos, zi, rms_buf, rms_st, seg_on, seg_par, seg_buf, seg_mast, seg
         fm = tau[ch_row[j]] / lever if use_sensor else f_meas_in[j]
         out[o_fm + j] = fm
         fe = out[o_fe + j]
-        fused = kalman_tick(kf_st[j], kf_q[j], kf_r[j], fe - f_prev[j], fm)
+        # the sEMG says nothing about a force its muscles cannot produce: trust the measurement (K = 1)
+        # once it is clearly (half the intention threshold) in such a direction
+        margin = 0.5 * int_par[j, 0]
+        covered = not ((fm < -margin and not (ch_cover[j] & 2)) or (fm > margin and not (ch_cover[j] & 1)))
+        fused = kalman_tick(kf_st[j], kf_q[j], kf_r[j] if covered else 0.0, fe - f_prev[j], fm)
         f_prev[j] = fe
         out[o_fu + j] = fused
         out[o_in + j] = intention_tick(int_st[j], int_par[j], fused, ev[j])
@@ -132,7 +147,7 @@ def chain_tick(sos, zi, rms_buf, rms_st, seg_on, seg_par, seg_buf, seg_mast, seg
 
 @njit(cache=True, nogil=True)
 def chain_block(sos, zi, rms_buf, rms_st, seg_on, seg_par, seg_buf, seg_mast, seg_st,
-                coef, term_emg, term_ch, term_sign, term_floor, ft_par, ch_row, ch_lever,
+                coef, term_emg, term_ch, term_sign, term_floor, ft_par, ch_row, ch_lever, ch_cover,
                 kf_q, kf_r, kf_st, f_prev, int_par, int_st,
                 emg, f_sensor, q, f_meas, use_sensor, out, events, segs, counts):
     """:func:`chain_tick` over n samples.
@@ -148,7 +163,7 @@ def chain_block(sos, zi, rms_buf, rms_st, seg_on, seg_par, seg_buf, seg_mast, se
     n_seg = 0
     for i in range(emg.shape[0]):
         flags = chain_tick(sos, zi, rms_buf, rms_st, seg_on, seg_par, seg_buf, seg_mast, seg_st,
-                           coef, term_emg, term_ch, term_sign, term_floor, ft_par, ch_row, ch_lever,
+                           coef, term_emg, term_ch, term_sign, term_floor, ft_par, ch_row, ch_lever, ch_cover,
                            kf_q, kf_r, kf_st, f_prev, int_par, int_st, ev,
                            emg[i], f_sensor[i], q[i], f_meas[i], use_sensor, out[i])
         if flags & 1:
@@ -227,6 +242,7 @@ class IntentionChain:
         self.term_floor = np.array([m.floor_n for _, _, m in terms])
         self.ch_row = np.array([ch.torque_row for ch in channels], dtype=np.int64)
         self.ch_lever = np.array([ch.lever_m for ch in channels], dtype=np.float64)
+        self.ch_cover = np.array([_cover(ch) for ch in channels], dtype=np.int64)
         gains = [ch.gain if ch.gain is not None else (c.gain if ch.terms else 1.0) for ch in channels]
         self.kalmans = [KalmanFusion(c.fs_hz, g, c.fusion_period_ms) for g in gains]
         self.kf_q = np.array([kf.q for kf in self.kalmans])
@@ -293,7 +309,7 @@ class IntentionChain:
     def _args(self):
         return (self.sos, self.zi, self.rms_buf, self.rms_st, self.segmenters is not None, self.seg_par,
                 self.seg_buf, self.seg_mast, self.seg_st, self.coef, self.term_emg, self.term_ch,
-                self.term_sign, self.term_floor, self.ft_par, self.ch_row, self.ch_lever,
+                self.term_sign, self.term_floor, self.ft_par, self.ch_row, self.ch_lever, self.ch_cover,
                 self.kf_q, self.kf_r, self.kf_st, self.f_prev,
                 self.int_par, self.int_st)
 

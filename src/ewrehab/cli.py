@@ -226,6 +226,121 @@ def fuse(
         out.print(f"fused force: {fused_out}; events: {events_path}")
 
 
+def _progress_printer(show: bool):
+    return (lambda msg: err.print(f"[dim]{msg}[/dim]")) if show else None
+
+
+def _table2_rows(res) -> list[dict]:
+    return [{k: r[k] for k in ("controller", "joint", "max_abs_error_deg", "mean_abs_error_deg")} for r in res.table2]
+
+
+def _table3_rows(res) -> list[dict]:
+    return [{k: r[k] for k in ("controller", "joint", "lambda", "t_pos_ms", "t_neg_ms")} for r in res.table3]
+
+
+def _print_table(title: str, rows: list[dict], cols: list[str]) -> None:
+    t = Table(title=title)
+    for c in cols:
+        t.add_column(c, justify="right")
+    for r in rows:
+        t.add_row(*[r[c] if isinstance(r[c], str) else _f(r[c]) for c in cols])
+    out.print(t)
+
+
+@app.command()
+@user_errors
+def tracking(
+    seed: Annotated[int, typer.Option(help="plant model-error and tuner seed")] = 0,
+    quick: Annotated[bool, typer.Option(help="a few seconds of simulation, tiny tuning budget")] = False,
+    out_dir: Annotated[Path, typer.Option("--out", help="report folder")] = Path("report/tracking"),
+    as_json: Annotated[bool, typer.Option("--json", help="print one JSON object")] = False,
+) -> None:
+    """Tune PD, AF-PID and DE-SMC by one IPSO budget, then Table 2 on other scenarios (Figs 10-11)."""
+    from .experiments.tracking import run_tracking, tune_controllers
+    from .report_control import tracking_section, write_page
+
+    prog = _progress_printer(not as_json and err.is_terminal)
+    tuning = tune_controllers(seed=seed, quick=quick, progress=prog)
+    res = run_tracking(tuning, seed=seed, quick=quick, progress=prog)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    index = write_page(out_dir, "Trajectory tracking", tracking_section(res, out_dir))
+    if as_json:
+        _print_json({"table2": _table2_rows(res), "fig10": res.fig10, "budget": res.budget,
+                     "tuned": [{"controller": t.name, "gains": dict(zip(t.names, t.gains.tolist())), "cost": t.cost}
+                               for t in res.tuned], "report": str(index)})
+        return
+    _print_table("Table 2: tracking error (deg)", _table2_rows(res),
+                 ["controller", "joint", "max_abs_error_deg", "mean_abs_error_deg"])
+    out.print(f"report: {index}")
+
+
+@app.command()
+@user_errors
+def compliance(
+    seed: Annotated[int, typer.Option(help="virtual subject (and plant) seed")] = 0,
+    quick: Annotated[bool, typer.Option(help="a few seconds of simulation, tiny tuning budget")] = False,
+    gain: Annotated[float, typer.Option(help="Kalman gain of the fused input")] = 0.4,
+    out_dir: Annotated[Path, typer.Option("--out", help="report folder")] = Path("report/compliance"),
+    as_json: Annotated[bool, typer.Option("--json", help="print one JSON object")] = False,
+) -> None:
+    """Active training per joint: t_pos, t_neg and lambda (Eq 32, Table 3); variable damping."""
+    from .experiments.compliance import run_compliance
+    from .experiments.tracking import tune_controllers
+    from .fusion.chain import ChainConfig
+    from .report_control import compliance_section, write_page
+
+    ChainConfig(gain=gain)  # reject a bad gain before the long tuning
+    prog = _progress_printer(not as_json and err.is_terminal)
+    tuning = tune_controllers(seed=seed, quick=quick, progress=prog)
+    res = run_compliance(tuning.controllers, tuning.controllers["PD"], seed=seed, quick=quick, gain=gain, progress=prog)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    index = write_page(out_dir, "Compliance control", compliance_section(res, out_dir))
+    if as_json:
+        _print_json({"table3": _table3_rows(res), "t_react_ms": res.t_react_ms,
+                     "variable_damping": res.variable_damping, "report": str(index)})
+        return
+    _print_table("Table 3: compliance coefficient", _table3_rows(res), ["controller", "joint", "lambda", "t_pos_ms", "t_neg_ms"])
+    out.print("t_react: " + ", ".join(f"{j} {_f(v, 0)} ms" for j, v in res.t_react_ms.items()))
+    out.print(f"report: {index}")
+
+
+@app.command()
+@user_errors
+def reproduce(
+    seed: Annotated[int, typer.Option(help="subject, plant and tuner seed")] = 0,
+    quick: Annotated[bool, typer.Option(help="short runs for a smoke test")] = False,
+    out_dir: Annotated[Path, typer.Option("--out", help="report folder")] = Path("report"),
+    as_json: Annotated[bool, typer.Option("--json", help="print one JSON object")] = False,
+) -> None:
+    """Fusion, tracking and compliance: Tables 1-3 beside the paper's in one report."""
+    from .experiments.compliance import run_compliance
+    from .experiments.fusion import FusionExperimentConfig, run_fusion_experiment
+    from .experiments.tracking import run_tracking, tune_controllers
+    from .report import write_report
+    from .report_control import compliance_section, reproduce_summary, tracking_section, write_page
+
+    prog = _progress_printer(not as_json and err.is_terminal)
+    fusion_res = run_fusion_experiment(FusionExperimentConfig(seed=seed, cycles=14 if quick else 30))
+    write_report(fusion_res, out_dir / "fusion")
+    if prog:
+        prog("fusion done")
+    tuning = tune_controllers(seed=seed, quick=quick, progress=prog)
+    track = run_tracking(tuning, seed=seed, quick=quick, progress=prog)
+    comp = run_compliance(tuning.controllers, tuning.controllers["PD"], seed=seed, quick=quick, progress=prog)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    body = (reproduce_summary(fusion_res, track, comp) + tracking_section(track, out_dir)
+            + compliance_section(comp, out_dir))
+    index = write_page(out_dir, "ewrehab: the paper's Tables 1-3 from simulation", body)
+    if as_json:
+        _print_json({"table1": fusion_res.table1(), "table2": _table2_rows(track), "table3": _table3_rows(comp),
+                     "t_react_ms": comp.t_react_ms, "variable_damping": comp.variable_damping, "report": str(index)})
+        return
+    _print_table("Table 1", fusion_res.table1(), ["gain", "start_force_n", "end_force_n", "duration_s", "lead_time_ms"])
+    _print_table("Table 2 (deg)", _table2_rows(track), ["controller", "joint", "max_abs_error_deg", "mean_abs_error_deg"])
+    _print_table("Table 3", _table3_rows(comp), ["controller", "joint", "lambda", "t_pos_ms", "t_neg_ms"])
+    out.print(f"report: {index}")
+
+
 def main() -> None:
     """Console entry point."""
     app()

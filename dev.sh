@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Fresh-machine entry points; only Python >= 3.11 is needed.
-#   bash dev.sh run   [ewrehab fusion options]  install into .venv, run the main job (report/)
+#   bash dev.sh run   [ewrehab reproduce options]  install into .venv, run the main job (report/)
 #   bash dev.sh test  [pytest options]          install with the test extras, run the suite
 #   bash dev.sh bench                           install with the dev extras, run the benchmarks
 set -euo pipefail
@@ -16,7 +16,7 @@ shift || true
 case "$cmd" in
   run)
     "$VENV/bin/python" -m pip install -q -e .
-    exec "$VENV/bin/ewrehab" fusion --out report "$@"
+    exec "$VENV/bin/ewrehab" reproduce --out report "$@"
     ;;
   test)
     "$VENV/bin/python" -m pip install -q -e ".[test,dev]"
@@ -24,7 +24,8 @@ case "$cmd" in
     ;;
   bench)
     "$VENV/bin/python" -m pip install -q -e ".[test,dev]"
-    exec "$VENV/bin/python" bench/sensing.py "$@"
+    "$VENV/bin/python" bench/sensing.py "$@"
+    exec "$VENV/bin/python" bench/control.py "$@"
     ;;
   *)
     echo "usage: bash dev.sh run|test|bench [args]" >&2

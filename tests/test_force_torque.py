@@ -122,7 +122,7 @@ def test_invalid_geometry_raises_one_line_user_input_error(bad):
     with pytest.raises(UserInputError) as info:
         HandleGeometry(**bad)
     assert "\n" not in str(info.value)
-    assert str(info.value).startswith("invalid handle geometry: ")
+    assert str(info.value).startswith("invalid HandleGeometry: ")
 
 
 def test_geometry_is_frozen_and_accepted_as_mapping():

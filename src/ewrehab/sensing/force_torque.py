@@ -26,9 +26,10 @@ from typing import Any
 
 import numpy as np
 from numba import njit
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import Field, field_validator
 
 from ..errors import UserInputError
+from ..validated import ValidatedModel
 
 __all__ = [
     "HandleGeometry",
@@ -62,7 +63,7 @@ def _vec3(v: Any, name: str, max_norm: float) -> tuple[float, float, float]:
     return (float(arr[0]), float(arr[1]), float(arr[2]))
 
 
-class HandleGeometry(BaseModel):
+class HandleGeometry(ValidatedModel):
     """Handle / sensor geometry (SI). Frozen; invalid values raise :class:`UserInputError`.
 
     ``gravity_o`` is gravity in {O}: the default (0, 0, -9.81) m/s^2 takes Z of {O} as up, so
@@ -71,8 +72,6 @@ class HandleGeometry(BaseModel):
     horizontal. ``handle_com_m`` (sensor frame) is recorded for the robot's gravity model: a
     3-axis force reading does not depend on where the handle's weight acts.
     """
-
-    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
     #: O to P along the forearm (set by the elastic prismatic pair), m.
     h_m: float = Field(0.25, gt=0.0, le=_MAX_LENGTH_M)
@@ -88,16 +87,6 @@ class HandleGeometry(BaseModel):
     handle_com_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
     #: Gravity in {O}, m/s^2.
     gravity_o: tuple[float, float, float] = (0.0, 0.0, -9.81)
-
-    def __init__(self, **data: Any) -> None:
-        try:
-            super().__init__(**data)
-        except ValidationError as exc:
-            err = exc.errors()[0]
-            loc = ".".join(str(p) for p in err["loc"]) or "geometry"
-            raise UserInputError(
-                f"invalid handle geometry: {loc}: {err['msg']} (got {err.get('input')!r})"
-            ) from None
 
     @field_validator("handle_com_m", mode="before")
     @classmethod

@@ -15,12 +15,14 @@ extended block by block while streaming equals one drawn in one go.
 
 from __future__ import annotations
 
-from typing import Any, Literal
+from typing import Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import Field, model_validator
 
-from ..errors import UserInputError
+from ..validated import ValidatedModel
+
+ConfigModel = ValidatedModel  # TEMP alias until subject/virtual.py imports ValidatedModel
 
 # Columns of the schedule table (one row per cycle), times in s from the start of the run.
 ONSET, RISE_END, HOLD_END, RELEASE_END, PERIOD_END, DRIVE_PEAK, MUSCLE, DIRECTION = range(8)
@@ -41,21 +43,7 @@ def muscle_for(joint: str, direction: float) -> int:
     return next(m for m in range(len(MUSCLES)) if MUSCLE_JOINT[m] == jj and MUSCLE_SIGN[m] == direction)
 
 
-class ConfigModel(BaseModel):
-    """Frozen pydantic model whose invalid values raise :class:`UserInputError` (one line)."""
-
-    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
-
-    def __init__(self, **data: Any) -> None:
-        try:
-            super().__init__(**data)
-        except ValidationError as exc:
-            err = exc.errors()[0]
-            loc = ".".join(str(p) for p in err["loc"]) + ": " if err["loc"] else ""
-            raise UserInputError(f"invalid {type(self).__name__}: {loc}{err['msg']} (got {err.get('input')!r})") from None
-
-
-class ProtocolConfig(ConfigModel):
+class ProtocolConfig(ValidatedModel):
     """What the subject is asked to do. Angles in degrees (edge units), times in s, force in N.
 
     ``joint`` and ``training_torque_nm`` (elbow, wrist, radioulnar; N m) are used by

@@ -15,9 +15,10 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import Field, model_validator
 
 from ..errors import UserInputError
+from ..validated import ValidatedModel
 from ..fusion.chain import ChainConfig, ChainOutput, FusedChannel, IntentionChain
 from ..fusion.intention import detect_intention
 from ..sensing.emg_filter import filter_emg
@@ -38,10 +39,8 @@ PAPER_LEAD_MS = 102.5
 BLOCK_SAMPLES = 2000
 
 
-class FusionExperimentConfig(BaseModel):
+class FusionExperimentConfig(ValidatedModel):
     """What to run; the chain's defaults are the paper's where it gives them."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
 
     seed: int = 0
     cycles: int = Field(30, ge=2, le=10000)

@@ -19,9 +19,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from numba import njit
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field
 
 from ..errors import UserInputError
+from ..validated import ValidatedModel
 from ..sensing.emg_filter import design_emg_sos, filter_emg, sos_tick
 from ..sensing.emg_force import QuadraticForceModel, quadratic_tick
 from ..sensing.envelope import ms_to_samples, sliding_rms_state, sliding_rms_tick
@@ -33,10 +34,8 @@ from .intention import IntentEvent, IntentionDetector, intention_tick
 from .kalman import KalmanFusion, kalman_tick
 
 
-class ChainConfig(BaseModel):
+class ChainConfig(ValidatedModel):
     """Parameters of the intention chain (units in the names; SI otherwise)."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
 
     fs_hz: float = Field(1000.0, ge=500.0, description="sampling rate")
     band_low_hz: float = Field(20.0, gt=0.0)

@@ -27,7 +27,8 @@ def _window(result: FusionResult, n_cycles: int = 3) -> slice:
     return slice(int(np.searchsorted(rec.t, t0)), int(np.searchsorted(rec.t, t1)))
 
 
-def _save(fig, path: Path) -> str:
+def save_figure(fig, path: Path) -> str:
+    """Save and close a figure; returns the file name."""
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -49,7 +50,7 @@ def figures(result: FusionResult, out: Path) -> dict[str, str]:
     ax[1].plot(t, o.emg_filtered[sl, 0] * MV_PER_V, lw=0.5, color="C1")
     ax[1].set_ylabel("filtered (mV)")
     ax[1].set_xlabel("time (s)")
-    names["Fig 4: raw and filtered sEMG (band-pass 20-450 Hz, notch)"] = _save(fig, out / "fig4_filtering.png")
+    names["Fig 4: raw and filtered sEMG (band-pass 20-450 Hz, notch)"] = save_figure(fig, out / "fig4_filtering.png")
 
     fig, ax = plt.subplots(figsize=(8, 3))
     ax.plot(t, o.rms[sl, 0] * MV_PER_V, lw=0.8, label="sliding RMS")
@@ -58,7 +59,7 @@ def figures(result: FusionResult, out: Path) -> dict[str, str]:
             ax.axvspan(max(a, t[0]), min(b, t[-1]), color="C2", alpha=0.2)
     ax.set_ylabel("biceps RMS (mV)")
     ax.set_xlabel("time (s); shaded: extracted active segments")
-    names["Fig 5: active segments extracted from the biceps sEMG"] = _save(fig, out / "fig5_segments.png")
+    names["Fig 5: active segments extracted from the biceps sEMG"] = save_figure(fig, out / "fig5_segments.png")
 
     fig, ax = plt.subplots(figsize=(8, 3))
     ax.plot(t, o.f_measured[sl, 0], label="measured", color="C3")
@@ -66,7 +67,7 @@ def figures(result: FusionResult, out: Path) -> dict[str, str]:
     ax.set_ylabel("force (N)")
     ax.set_xlabel("time (s)")
     ax.legend()
-    names["Fig 6: force estimated from sEMG against measured force"] = _save(fig, out / "fig6_estimated_force.png")
+    names["Fig 6: force estimated from sEMG against measured force"] = save_figure(fig, out / "fig6_estimated_force.png")
 
     fig, axs = plt.subplots(2, 2, figsize=(9, 5), sharex=True, sharey=True)
     for ax, r in zip(axs.ravel(), [r for r in result.runs if r.gain < 1][:4]):
@@ -77,7 +78,7 @@ def figures(result: FusionResult, out: Path) -> dict[str, str]:
     axs[0, 0].legend()
     for ax in axs[1]:
         ax.set_xlabel("time (s)")
-    names["Fig 7: Kalman fusion at each gain"] = _save(fig, out / "fig7_fusion_gains.png")
+    names["Fig 7: Kalman fusion at each gain"] = save_figure(fig, out / "fig7_fusion_gains.png")
 
     sl13 = _window(result, 10)
     fig, ax = plt.subplots(figsize=(9, 3))
@@ -87,11 +88,12 @@ def figures(result: FusionResult, out: Path) -> dict[str, str]:
     ax.set_xlabel("time (s)")
     ax.set_ylabel("force (N)")
     ax.legend()
-    names["Fig 13: fused against measured force over several cycles"] = _save(fig, out / "fig13_fused_vs_measured.png")
+    names["Fig 13: fused against measured force over several cycles"] = save_figure(fig, out / "fig13_fused_vs_measured.png")
     return names
 
 
-def _fmt(v: float, nd: int = 2) -> str:
+def fmt(v: float | None, nd: int = 2) -> str:
+    """A number for a table; n/a for None, NaN or inf."""
     return "n/a" if v is None or not np.isfinite(v) else f"{v:.{nd}f}"
 
 
@@ -119,27 +121,21 @@ def write_report(result: FusionResult, out: str | Path) -> Path:
     for r in rows:
         p = paper.get(r["gain"], {})
         body.append(
-            f"<tr><td>{r['gain']:g}</td><td>{_fmt(r['start_force_n'])}</td><td>{_fmt(p.get('start_force_n'))}</td>"
-            f"<td>{_fmt(r['end_force_n'])}</td><td>{_fmt(p.get('end_force_n'))}</td>"
-            f"<td>{_fmt(r['duration_s'], 3)}</td><td>{_fmt(p.get('duration_s'), 3)}</td>"
-            f"<td>{_fmt(r['start_lead_ms'], 1)}</td><td>{_fmt(r['end_lead_ms'], 1)}</td>"
-            f"<td>{_fmt(r['lead_time_ms'], 1)}</td><td>{r['cycles']}</td><td>{r['false_onsets']}</td></tr>"
+            f"<tr><td>{r['gain']:g}</td><td>{fmt(r['start_force_n'])}</td><td>{fmt(p.get('start_force_n'))}</td>"
+            f"<td>{fmt(r['end_force_n'])}</td><td>{fmt(p.get('end_force_n'))}</td>"
+            f"<td>{fmt(r['duration_s'], 3)}</td><td>{fmt(p.get('duration_s'), 3)}</td>"
+            f"<td>{fmt(r['start_lead_ms'], 1)}</td><td>{fmt(r['end_lead_ms'], 1)}</td>"
+            f"<td>{fmt(r['lead_time_ms'], 1)}</td><td>{r['cycles']}</td><td>{r['false_onsets']}</td></tr>"
         )
     cfg = result.config
     m = result.model
     naive = result.naive.row() if result.naive else None
     naive_html = "" if naive is None else (
         f"<p>Ablation: the same gain {naive['gain']:g} applied per sample (the naive 1 kHz design) leads by "
-        f"{_fmt(naive['lead_time_ms'], 1)} ms (start {_fmt(naive['start_lead_ms'], 1)} ms), against "
-        f"{_fmt(next(r['lead_time_ms'] for r in rows if abs(r['gain'] - naive['gain']) < 1e-9), 1)} ms with the gain "
+        f"{fmt(naive['lead_time_ms'], 1)} ms (start {fmt(naive['start_lead_ms'], 1)} ms), against "
+        f"{fmt(next(r['lead_time_ms'] for r in rows if abs(r['gain'] - naive['gain']) < 1e-9), 1)} ms with the gain "
         f"stated per {cfg.chain.fusion_period_ms:g} ms fusion period.</p>")
-    fig_html = "\n".join(f"<figure><img src='{html.escape(f)}' alt='{html.escape(c)}'><figcaption>{html.escape(c)}"
-                         f"</figcaption></figure>" for c, f in figs.items())
-    page = f"""<!doctype html><html><head><meta charset="utf-8"><title>ewrehab fusion report</title>
-<style>body{{font-family:sans-serif;max-width:60em;margin:2em auto}}table{{border-collapse:collapse}}
-td,th{{border:1px solid #999;padding:2px 6px;text-align:right}}img{{max-width:100%}}</style></head><body>
-<h1>Force-sEMG fusion on the virtual subject</h1>
-<p>Seed {cfg.seed}, {cfg.cycles} cycles ({cfg.calibration_cycles} for calibration, the rest evaluated),
+    body_html = f"""<p>Seed {cfg.seed}, {cfg.cycles} cycles ({cfg.calibration_cycles} for calibration, the rest evaluated),
 threshold {cfg.chain.threshold_n:g} N, minimum duration {cfg.chain.min_duration_ms:g} ms, RMS window
 {cfg.chain.rms_window_ms:g} ms, gain per {cfg.chain.fusion_period_ms:g} ms fusion period.
 Biceps force model (Eq 16): a = {', '.join(f'{c:.4g}' for c in m.coef_)}, R&sup2; = {m.r2_:.3f},
@@ -153,9 +149,24 @@ residual SD = {m.residual_sd_n:.2f} N.</p>
 the measured force alone. Force-only false onsets at rest: {result.rest_false_onsets_force_only}.</p>
 {naive_html}
 <h2>Figures</h2>
-{fig_html}
-</body></html>
+{figures_html(figs)}"""
+    return write_page(out, "Force-sEMG fusion on the virtual subject", body_html)
+
+
+def figures_html(figs: dict[str, str]) -> str:
+    """<figure> elements for {caption: file name}."""
+    return "\n".join(f"<figure><img src='{html.escape(f)}' alt='{html.escape(c)}'><figcaption>{html.escape(c)}"
+                     "</figcaption></figure>" for c, f in figs.items())
+
+
+def write_page(out: Path, title: str, body: str) -> Path:
+    """Write ``out/index.html`` with the shared style; returns its path."""
+    out.mkdir(parents=True, exist_ok=True)
+    page = f"""<!doctype html><html><head><meta charset="utf-8"><title>{html.escape(title)}</title>
+<style>body{{font-family:sans-serif;max-width:64em;margin:2em auto}}table{{border-collapse:collapse}}
+td,th{{border:1px solid #999;padding:2px 6px;text-align:right}}img{{max-width:100%}}</style></head><body>
+<h1>{html.escape(title)}</h1>{body}</body></html>
 """
-    index = out / "index.html"
-    index.write_text(page)
-    return index
+    path = out / "index.html"
+    path.write_text(page)
+    return path

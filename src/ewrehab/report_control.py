@@ -7,26 +7,14 @@ import html
 import json
 from pathlib import Path
 
-import matplotlib
+from .report import figures_html, fmt, save_figure, write_page  # first: selects matplotlib's Agg backend
 
-matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from .control.types import JOINTS  # noqa: E402
 from .experiments.compliance import PAPER_TABLE3, ComplianceResult  # noqa: E402
 from .experiments.tracking import PAPER_TABLE2, TrackingResult  # noqa: E402
-
-
-def _f(v, nd=2) -> str:
-    return "n/a" if v is None or not np.isfinite(v) else f"{v:.{nd}f}"
-
-
-def _save(fig, path: Path) -> str:
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return path.name
 
 
 def tracking_figures(res: TrackingResult, out: Path) -> dict[str, str]:
@@ -53,7 +41,7 @@ def tracking_figures(res: TrackingResult, out: Path) -> dict[str, str]:
             ax.set_xlabel("time (s)")
         caption = ("Fig 10: pulse, triangular and sinusoidal references, no disturbance" if keys
                    else "Fig 11: human-like minimum-jerk trajectories with disturbance")
-        names[caption] = _save(fig, out / f"{fig_name}_tracking.png")
+        names[caption] = save_figure(fig, out / f"{fig_name}_tracking.png")
     return names
 
 
@@ -70,12 +58,7 @@ def compliance_figures(res: ComplianceResult, out: Path) -> dict[str, str]:
         ax.set_xlabel(f"{joint} angle (deg)")
         ax.set_ylabel("interaction force (N)")
     return {"Fig 15: force against position (DE-SMC, fused input); grey: the 2 N transition zone":
-            _save(fig, out / "fig15_force_position.png")}
-
-
-def _figs_html(figs: dict[str, str]) -> str:
-    return "\n".join(f"<figure><img src='{html.escape(f)}' alt='{html.escape(c)}'><figcaption>{html.escape(c)}"
-                     "</figcaption></figure>" for c, f in figs.items())
+            save_figure(fig, out / "fig15_force_position.png")}
 
 
 def tracking_section(res: TrackingResult, out: Path) -> str:
@@ -85,8 +68,8 @@ def tracking_section(res: TrackingResult, out: Path) -> str:
     for r in res.table2:
         p = PAPER_TABLE2[r["controller"]]
         j = JOINTS.index(r["joint"])
-        rows.append(f"<tr><td>{r['controller']}</td><td>{r['joint']}</td><td>{_f(r['max_abs_error_deg'])}</td>"
-                    f"<td>{_f(p['max'][j])}</td><td>{_f(r['mean_abs_error_deg'])}</td><td>{_f(p['mean'][j])}</td></tr>")
+        rows.append(f"<tr><td>{r['controller']}</td><td>{r['joint']}</td><td>{fmt(r['max_abs_error_deg'])}</td>"
+                    f"<td>{fmt(p['max'][j])}</td><td>{fmt(r['mean_abs_error_deg'])}</td><td>{fmt(p['mean'][j])}</td></tr>")
     tuned = "".join(f"<li>{t.name}: cost {t.cost:.4g}; " + ", ".join(f"{n} = {v:.4g}" for n, v in zip(t.names, t.gains))
                     + "</li>" for t in res.tuned)
     return f"""<h2>Table 2: tracking error (deg), ours beside the paper's</h2>
@@ -96,7 +79,7 @@ cost (ITAE of the joint error plus {res.effort_weight:g} x mean squared torque) 
 disturbance seeds. Trajectories are minimum-jerk profiles within human ranges, not measured human motion.</p>
 <table><tr><th>controller</th><th>joint</th><th>max</th><th>paper</th><th>mean</th><th>paper</th></tr>{''.join(rows)}</table>
 <p>Tuned gains:</p><ul>{tuned}</ul>
-{_figs_html(tracking_figures(res, out))}"""
+{figures_html(tracking_figures(res, out))}"""
 
 
 def compliance_section(res: ComplianceResult, out: Path) -> str:
@@ -106,30 +89,18 @@ def compliance_section(res: ComplianceResult, out: Path) -> str:
     rows = []
     for r in res.table3:
         p = PAPER_TABLE3[r["controller"]][JOINTS.index(r["joint"])]
-        rows.append(f"<tr><td>{r['controller']}</td><td>{r['joint']}</td><td>{_f(r['lambda'])}</td><td>{_f(p)}</td>"
-                    f"<td>{_f(r['t_pos_ms'], 0)}</td><td>{_f(r['t_neg_ms'], 0)}</td></tr>")
-    vd = "".join(f"<tr><td>{r['joint']}</td><td>{r['damping']}</td><td>{_f(r['lambda'])}</td>"
-                 f"<td>{_f(r['peak_jerk_rad_s3'], 0)}</td></tr>" for r in res.variable_damping)
-    react = ", ".join(f"{j} {_f(v, 0)} ms" for j, v in res.t_react_ms.items())
+        rows.append(f"<tr><td>{r['controller']}</td><td>{r['joint']}</td><td>{fmt(r['lambda'])}</td><td>{fmt(p)}</td>"
+                    f"<td>{fmt(r['t_pos_ms'], 0)}</td><td>{fmt(r['t_neg_ms'], 0)}</td></tr>")
+    vd = "".join(f"<tr><td>{r['joint']}</td><td>{r['damping']}</td><td>{fmt(r['lambda'])}</td>"
+                 f"<td>{fmt(r['peak_jerk_rad_s3'], 0)}</td></tr>" for r in res.variable_damping)
+    react = ", ".join(f"{j} {fmt(v, 0)} ms" for j, v in res.t_react_ms.items())
     return f"""<h2>Table 3: compliance coefficient (Eq 32), ours beside the paper's</h2>
 <p>Active training, {res.cycles} intended pulses per joint, fused input at K = {res.gain:g}.
 t_react (reference: measured force only, PD) = {react}; the paper assumed 400 ms.</p>
 <table><tr><th>controller</th><th>joint</th><th>&lambda;</th><th>paper</th><th>t_pos (ms)</th><th>t_neg (ms)</th></tr>{''.join(rows)}</table>
 <h2>Beyond the paper: variable-damping admittance (DE-SMC, fused input)</h2>
 <table><tr><th>joint</th><th>damping</th><th>&lambda;</th><th>peak jerk (rad/s&sup3;)</th></tr>{vd}</table>
-{_figs_html(compliance_figures(res, out))}"""
-
-
-def write_page(out: Path, title: str, body: str) -> Path:
-    """Write ``index.html`` (or a named page) with the shared style."""
-    out.mkdir(parents=True, exist_ok=True)
-    page = f"""<!doctype html><html><head><meta charset="utf-8"><title>{html.escape(title)}</title>
-<style>body{{font-family:sans-serif;max-width:64em;margin:2em auto}}table{{border-collapse:collapse}}
-td,th{{border:1px solid #999;padding:2px 6px;text-align:right}}img{{max-width:100%}}</style></head><body>
-<h1>{html.escape(title)}</h1>{body}</body></html>"""
-    path = out / "index.html"
-    path.write_text(page)
-    return path
+{figures_html(compliance_figures(res, out))}"""
 
 
 def _ranking(values: dict[str, float], reverse: bool = False) -> str:
@@ -143,16 +114,16 @@ def reproduce_summary(fusion_res, track: TrackingResult, comp: ComplianceResult)
 
     paper1 = {p["gain"]: p for p in PAPER_TABLE1}
     rows1 = "".join(
-        f"<tr><td>{r['gain']:g}</td><td>{_f(r['start_force_n'])}</td><td>{_f(paper1[r['gain']]['start_force_n'])}</td>"
-        f"<td>{_f(r['end_force_n'])}</td><td>{_f(paper1[r['gain']]['end_force_n'])}</td><td>{_f(r['duration_s'], 3)}</td>"
-        f"<td>{_f(paper1[r['gain']]['duration_s'], 3)}</td><td>{_f(r['lead_time_ms'], 1)}</td></tr>"
+        f"<tr><td>{r['gain']:g}</td><td>{fmt(r['start_force_n'])}</td><td>{fmt(paper1[r['gain']]['start_force_n'])}</td>"
+        f"<td>{fmt(r['end_force_n'])}</td><td>{fmt(paper1[r['gain']]['end_force_n'])}</td><td>{fmt(r['duration_s'], 3)}</td>"
+        f"<td>{fmt(paper1[r['gain']]['duration_s'], 3)}</td><td>{fmt(r['lead_time_ms'], 1)}</td></tr>"
         for r in fusion_res.table1() if r["gain"] in paper1)
     lines = []
     k04 = next((r for r in fusion_res.table1() if abs(r["gain"] - 0.4) < 1e-9), None)
     if k04:
-        lines.append(f"Lead time at K = 0.4: ours {_f(k04['lead_time_ms'], 1)} ms, paper {PAPER_LEAD_MS} ms "
-                     f"(start lead {_f(k04['start_lead_ms'], 1)} ms, end lead {_f(k04['end_lead_ms'], 1)} ms; see docs/results.md).")
-        lines.append(f"End force at K = 0.4: ours {_f(k04['end_force_n'])} N, paper {paper1[0.4]['end_force_n']} N.")
+        lines.append(f"Lead time at K = 0.4: ours {fmt(k04['lead_time_ms'], 1)} ms, paper {PAPER_LEAD_MS} ms "
+                     f"(start lead {fmt(k04['start_lead_ms'], 1)} ms, end lead {fmt(k04['end_lead_ms'], 1)} ms; see docs/results.md).")
+        lines.append(f"End force at K = 0.4: ours {fmt(k04['end_force_n'])} N, paper {paper1[0.4]['end_force_n']} N.")
     for j, joint in enumerate(JOINTS):
         ours = {r["controller"]: r["mean_abs_error_deg"] for r in track.table2 if r["joint"] == joint}
         paper = {c: PAPER_TABLE2[c]["mean"][j] for c in PAPER_TABLE2}
@@ -163,8 +134,8 @@ def reproduce_summary(fusion_res, track: TrackingResult, comp: ComplianceResult)
         lam_p = {c: PAPER_TABLE3[c][j] for c in PAPER_TABLE3}
         same3 = _ranking(lam, True) == _ranking(lam_p, True)
         lines.append(f"Table 3, {joint}, lambda ranking: ours {_ranking(lam, True)}, paper {_ranking(lam_p, True)}"
-                     f"{'' if same3 else ' (differs)'}; DE-SMC lambda ours {_f(lam.get('DE-SMC', float('nan')))}, "
-                     f"paper {_f(lam_p['DE-SMC'])}.")
+                     f"{'' if same3 else ' (differs)'}; DE-SMC lambda ours {fmt(lam.get('DE-SMC', float('nan')))}, "
+                     f"paper {fmt(lam_p['DE-SMC'])}.")
     items = "".join(f"<li>{html.escape(x)}</li>" for x in lines)
     return f"""<h2>Table 1: force-sEMG fusion (full report: <a href="fusion/index.html">fusion</a>)</h2>
 <table><tr><th>K</th><th>start (N)</th><th>paper</th><th>end (N)</th><th>paper</th><th>duration (s)</th><th>paper</th>

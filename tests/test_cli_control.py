@@ -41,3 +41,14 @@ def test_compliance_quick_json(tmp_path):
 def test_bad_options_exit_2(args, tmp_path):
     r = runner.invoke(app, args + ["--quick", "--out", str(tmp_path / "o")])
     assert r.exit_code == 2 and "Traceback" not in r.output
+
+
+def test_reproduce_quick_writes_one_report_with_tables_1_to_3(tmp_path):
+    r = runner.invoke(app, ["reproduce", "--quick", "--json", "--out", str(tmp_path / "r")])
+    assert r.exit_code == 0, r.output
+    res = json.loads(r.output)
+    assert len(res["table1"]) == 5 and len(res["table2"]) == 9 and len(res["table3"]) == 9
+    page = (tmp_path / "r" / "index.html").read_text()
+    for needle in ("Table 1", "Table 2", "Table 3", "paper", "Where we differ from the paper", "variable-damping"):
+        assert needle in page
+    assert (tmp_path / "r" / "fusion" / "index.html").is_file()

@@ -606,3 +606,68 @@ def test_closed_loop_determinism_and_bad_input():
         ProtocolConfig(mode="active_training", training_torque_nm=(3.0, 0.0, 0.3))
     with pytest.raises(UserInputError):
         SubjectParams(torque_only_max_torque_nm=(40.0, -1.0, 9.0))
+
+
+
+def test_step_fast_path_mixed_with_blocks_equals_one_batch():
+    """step, step_arrays and process_block interleaved in stretches of up to 3000 samples, across
+    the noise blocks step draws ahead (NOISE_BLOCK_ROWS), the growth of the schedule and a
+    schedule drawn ahead by cycles_until, give the one-block run; so does open loop."""
+    proto = dict(cycles_per_block=3, rest_s=1.0, lead_in_s=0.5)
+    n = 11000
+    qd = 2.0 * np.sin(np.linspace(0.0, 30.0, n))[:, None] * np.array([1.0, 0.3, -0.5])
+    vs = _training("elbow", 12, **proto)
+    vs.start(FS, closed_loop=True)
+    batch = vs.process_block(n, qd=qd)
+    vs.start(FS, closed_loop=True)
+    rng = np.random.default_rng(2)
+    emg, tau, direction, cycles, done, turn = [], [], [], [], 0, 0
+    while done < n:
+        k = int(min(rng.integers(1, 3000), n - done))
+        if turn % 3 == 0:
+            r = vs.process_block(k, qd=qd[done : done + k])
+            emg += list(r.emg)
+            tau += list(r.tau_muscle)
+            direction += list(r.intent_direction)
+            cycles += r.cycles
+        elif turn % 3 == 1:  # qd as a (3,) array, a list, a (1, 3) array: the samples keep their arrays
+            forms = (lambda i: qd[i], lambda i: list(qd[i]), lambda i: qd[i : i + 1])
+            steps = [vs.step(qd=forms[i % 3](i)) for i in range(done, done + k)]
+            emg += [x.emg for x in steps]
+            tau += [x.tau_muscle for x in steps]
+            direction += [x.intent_direction for x in steps]
+            cycles += [c for x in steps for c in x.cycles]
+        else:
+            first = vs.step_arrays(qd[done])
+            emg.append(first[0].copy()), tau.append(first[1].copy()), direction.append(first[2])
+            for i in range(done + 1, done + k):
+                e, t, d = vs.step_arrays(qd[i])
+                assert e is first[0] and t is first[1]  # one buffer, overwritten by the next tick
+                emg.append(e.copy()), tau.append(t.copy()), direction.append(d)
+            cycles += [c for c in vs.cycles_until((done + k) / FS) if c[0] >= done / FS]
+        vs.cycles_until((done + k) / FS + 20.0)  # drawing the schedule ahead changes nothing
+        done += k
+        turn += 1
+    assert turn > 6
+    assert np.array_equal(np.array(emg), batch.emg)
+    assert np.array_equal(np.array(tau), batch.tau_muscle)
+    assert np.array_equal(np.array(direction), batch.intent_direction)
+    assert cycles == batch.cycles
+    with pytest.raises(UserInputError):
+        vs.step_arrays(np.array([0.0, np.inf, 0.0]))
+    with pytest.raises(UserInputError):
+        vs.step(qd=np.zeros(2))
+    # open loop: blocks and steps interleaved over a noise-block boundary
+    vs = VirtualSubject(seed=13)
+    whole = vs.simulate(duration_s=9.0)
+    vs.start(FS)
+    head = vs.process_block(100)
+    steps = [vs.step() for _ in range(5000)]
+    tail = vs.process_block(len(whole.t) - 5100)
+    names = ("emg", "force_sensor", "q", "tau_muscle", "force_true", "drive", "activation", "fatigue", "handle_force")
+    for name in names:
+        got = np.concatenate([getattr(head, name), np.array([getattr(x, name) for x in steps]), getattr(tail, name)])
+        assert np.array_equal(got, getattr(whole, name)), name
+    assert np.array_equal(np.array([x.t for x in steps]), whole.t[100:5100])
+    with pytest.raises(UserInputError):
+        vs.step_arrays(np.zeros(3))  # the closed-loop accessor

@@ -41,11 +41,10 @@ TARE_TICKS = 1000  # 1 s of the subject's 2 s lead-in rest, robot holding Q0
 
 
 def subject_stepper(subject: VirtualSubject) -> Callable[[np.ndarray], tuple[np.ndarray, np.ndarray, int]]:
-    """Adapter: the subject's closed-loop step as the session driver expects it."""
-    def step(qd: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
-        s = subject.step(qd=qd)
-        return s.emg, s.tau_muscle, s.intent_direction
-    return step
+    """Adapter: the subject's closed-loop step as the session driver expects it
+    (:meth:`VirtualSubject.step_arrays`: views the next tick overwrites, which ``run_session``
+    copies into its log and hands on the same tick)."""
+    return subject.step_arrays
 
 
 def _new_subject(seed: int, joint: str, cycles: int, fs_hz: float) -> VirtualSubject:

@@ -12,10 +12,12 @@ weight, bias, noise, quantisation). In closed loop (:func:`closed_loop_tick`, fo
 that computes the motion and the sensor itself) only the muscle and sEMG kernels run, the
 motion drift taking the joint speed from the caller. SI units throughout.
 
-``simulate`` is ``start`` followed by one ``process_block`` over the whole run; ``step`` is
-``process_block`` of one sample; all run the same kernel, so they agree exactly. Random
-numbers come from numpy ``Generator(PCG64)`` streams spawned from the seed, drawn in the same
-order whatever the block size. See ``docs/virtual_subject.md`` for the parameters and sources.
+``simulate`` is ``start`` followed by one ``process_block`` over the whole run; ``step`` gives
+the numbers of a ``process_block`` of one sample, calling the per-sample kernel on preallocated
+buffers; all run the same kernel, so they agree exactly. Random numbers come from numpy
+``Generator(PCG64)`` streams spawned from the seed, drawn in the same order whatever the block
+size (``step`` takes them from blocks drawn ahead: the Generator gives the same numbers drawn
+row by row or in blocks). See ``docs/virtual_subject.md`` for the parameters and sources.
 """
 
 from __future__ import annotations
@@ -62,6 +64,8 @@ N_PHYS = 12  # physiology normals per sample: fresh-spectrum (3), fatigued-spect
 N_WHITE = 15  # open loop: the physiology normals, then sensor noise (3)
 MODES = {"elbow_pulse": 0, "radioulnar_alternating": 1, "active_training": 2}
 MODE_TRAINING = 2
+NOISE_BLOCK_ROWS = 4096  # samples of normals ``step`` draws at a time
+_F64 = np.dtype(np.float64)
 
 
 def _u(rng: np.random.Generator, lo: float, hi: float, n: int | None = None):
@@ -168,6 +172,58 @@ class SetupConfig(ConfigModel):
     mains_hz: float = Field(50.0, gt=0.0)
     sensor_noise_n: float = Field(0.05, ge=0.0)
     sensor_resolution_n: float = Field(0.02, ge=0.0)
+
+
+class _Normals:
+    """Standard normals for the kernels, one row per sample, the columns taken side by side from
+    ``streams`` [(generator, width), ...]. :meth:`row` hands them out from blocks of
+    ``NOISE_BLOCK_ROWS`` drawn ahead, :meth:`take` the rest of the block then fresh draws; numpy's
+    Generator draws the same numbers in blocks as row by row, so the stream is unchanged."""
+
+    def __init__(self, streams: list[tuple[np.random.Generator, int]]) -> None:
+        self.streams = streams
+        self.block = np.empty((0, sum(k for _, k in streams)))
+        self.pos = 0
+
+    def _draw(self, n: int) -> np.ndarray:
+        if len(self.streams) == 1:
+            rng, k = self.streams[0]
+            return rng.standard_normal((n, k))
+        w = np.empty((n, self.block.shape[1]))
+        c = 0
+        for rng, k in self.streams:
+            w[:, c : c + k] = rng.standard_normal((n, k))
+            c += k
+        return w
+
+    def row(self) -> np.ndarray:
+        """The next sample's normals (a view of the block: read, never write)."""
+        if self.pos == self.block.shape[0]:
+            self.block, self.pos = self._draw(NOISE_BLOCK_ROWS), 0
+        self.pos += 1
+        return self.block[self.pos - 1]
+
+    def take(self, n: int) -> np.ndarray:
+        """The next ``n`` samples' normals, (n, width)."""
+        k = min(n, self.block.shape[0] - self.pos)
+        head = self.block[self.pos : self.pos + k]
+        self.pos += k
+        if k == n:
+            return head
+        return self._draw(n) if k == 0 else np.concatenate([head, self._draw(n - k)])
+
+
+def _joint_velocities(qd, n: int) -> np.ndarray:
+    """``qd`` (rad/s: (3,) held, (n, 3) per sample, None = still) as a checked (n, 3) array."""
+    v = np.zeros((n, 3))
+    if qd is not None:
+        qd = np.asarray(qd, dtype=np.float64)
+        if qd.shape not in ((3,), (n, 3)):
+            raise UserInputError(f"qd must have shape (3,) or ({n}, 3) (joint velocities, rad/s), got {qd.shape}")
+        v[:] = qd
+        if not np.isfinite(v).all():
+            raise UserInputError("qd must be finite (joint velocities, rad/s)")
+    return v
 
 
 def _streams(seed: int) -> list[np.random.Generator]:
@@ -417,24 +473,41 @@ def emg_shape_sos(corner_hz: float, highpass_hz: float, fs_hz: float) -> np.ndar
     return np.ascontiguousarray(_unit_gain(sos, fs_hz))
 
 
-
 # --- results -----------------------------------------------------------------------------------
 
 
-@dataclass
-class SubjectSample:
-    """One tick of the virtual subject (units and meaning as in :class:`SubjectRecording`)."""
+def _cycles_in(tab: np.ndarray, t0_s: float, t1_s: float) -> list[tuple[float, float, int]]:
+    """Pulses of the schedule table ``tab`` with t0_s <= onset < t1_s as (onset_s, offset_s, direction)."""
+    sel = (tab[:, ONSET] >= t0_s) & (tab[:, ONSET] < t1_s)
+    return [(float(r[ONSET]), float(r[RELEASE_END]), int(r[DIRECTION])) for r in tab[sel]]
 
-    t: float
-    emg: np.ndarray
-    force_sensor: np.ndarray
-    q: np.ndarray
-    tau_muscle: np.ndarray
-    handle_force: float
-    force_true: np.ndarray
-    drive: np.ndarray
-    activation: np.ndarray
-    fatigue: np.ndarray
+
+def _columns(c: int, k: int) -> property:
+    """Columns c .. c + k - 1 of a sample's output row, as a view."""
+    return property(lambda self: self._row[c : c + k])
+
+
+class SubjectSample:
+    """One tick of the virtual subject (units and meaning as in :class:`SubjectRecording`): ``t``
+    (s) and named views of the tick's own output row (columns ``O_*``)."""
+
+    __slots__ = ("t", "_row")
+
+    def __init__(self, t: float, row: np.ndarray) -> None:
+        self.t, self._row = t, row
+
+    emg = _columns(O_EMG, 3)
+    force_sensor = _columns(O_FSENS, 3)
+    q = _columns(O_Q, 3)
+    tau_muscle = _columns(O_TAU, 3)
+    force_true = _columns(O_FTRUE, 3)
+    drive = _columns(O_DRIVE, 3)
+    activation = _columns(O_ACT, 3)
+    fatigue = _columns(O_FATIGUE, 3)
+
+    @property
+    def handle_force(self) -> float:
+        return float(self._row[O_HANDLE])
 
 
 @dataclass
@@ -503,19 +576,27 @@ class SubjectRecording:
         )
 
 
-@dataclass
 class ClosedLoopSample:
-    """One closed-loop tick (units and meaning as in :class:`ClosedLoopRecording`)."""
+    """One closed-loop tick (units and meaning as in :class:`ClosedLoopRecording`): ``t`` (s),
+    ``intent_direction`` and named views of the tick's own output row; ``cycles`` (the pulses
+    starting in this tick) is read off the schedule table when asked for."""
 
-    t: float
-    emg: np.ndarray
-    tau_muscle: np.ndarray
-    drive: np.ndarray
-    activation: np.ndarray
-    fatigue: np.ndarray
-    intended_torque: np.ndarray
-    intent_direction: int
-    cycles: list[tuple[float, float, int]]
+    __slots__ = ("t", "intent_direction", "_row", "_table", "_t_end")
+
+    def __init__(self, t: float, row: np.ndarray, table: np.ndarray, t_end: float) -> None:
+        self.t, self._row, self._table, self._t_end = t, row, table, t_end
+        self.intent_direction = int(row[O_DIRECTION])
+
+    emg = _columns(O_EMG, 3)
+    tau_muscle = _columns(O_TAU, 3)
+    drive = _columns(O_DRIVE, N_MUS)
+    activation = _columns(O_ACT, N_MUS)
+    fatigue = _columns(O_FATIGUE, N_EMG)
+    intended_torque = _columns(O_INTENDED, 3)
+
+    @property
+    def cycles(self) -> list[tuple[float, float, int]]:
+        return _cycles_in(self._table, self.t, self._t_end)
 
 
 @dataclass
@@ -561,7 +642,9 @@ class VirtualSubject:
     ``start(fs, closed_loop=True)`` runs the subject against an external plant (required for
     ``mode="active_training"``): ``step(qd)`` / ``process_block(n, qd)`` then return
     :class:`ClosedLoopSample` / :class:`ClosedLoopRecording` (sEMG, muscle torques, drive,
-    activation, intention) and prescribe no angles and synthesise no sensor reading.
+    activation, intention) and prescribe no angles and synthesise no sensor reading;
+    ``step_arrays(qd)`` is the same step returning only reused (emg, tau_muscle) buffers and
+    the intended direction, for a per-tick session loop.
     """
 
     def __init__(
@@ -600,7 +683,7 @@ class VirtualSubject:
         sp, su, pr = self.params, self.setup, self.protocol
         if pr.mode == "active_training" and not closed_loop:
             raise UserInputError("active_training needs a plant to move the joint: start(fs_hz, closed_loop=True)")
-        _, rng_sched, self._rng_phys, self._rng_sensor = _streams(self.seed)
+        _, rng_sched, rng_phys, rng_sensor = _streams(self.seed)
         q0 = self.rest_pose()
         ref = self.reference_torque_nm()
         mp = np.empty((N_MUS, N_MP))
@@ -643,6 +726,28 @@ class VirtualSubject:
         self._z_dr = np.zeros((3, self._sos_dr.shape[0], 2))
         self.closed_loop = bool(closed_loop)
         self.fs_hz = float(fs_hz)
+        if self.closed_loop:
+            self._noise = _Normals([(rng_phys, N_PHYS)])
+            self._row = np.empty(N_OUT_MUSCLE)
+        else:
+            self._noise = _Normals([(rng_phys, N_PHYS), (rng_sensor, N_WHITE - N_PHYS)])
+            self._row = np.empty(N_OUT)
+        self._emg_out, self._tau_out = self._row[O_EMG : O_EMG + 3], self._row[O_TAU : O_TAU + 3]
+        self._zero3 = np.zeros(3)
+        self._cover(0.0)
+
+    def _cover(self, t_s: float) -> None:
+        """Draw the schedule past ``t_s`` (s) and hand its contiguous table to the kernels' argument
+        tuple; the per-sample paths call this only once ``t_s`` reaches ``_horizon_s``, the last
+        onset drawn, so the table is re-copied only when the schedule grew."""
+        self.schedule.cover_time(t_s)
+        self._sched = np.ascontiguousarray(self.schedule.table)
+        self._horizon_s = float(self._sched[-1, ONSET])
+        head = (self._par, self._mp, self._chp, self._xtalk) + (() if self.closed_loop else (self._ftp,))
+        self._args = head + (
+            self._sched, self._sos_fr, self._sos_fa, self._sos_dr, self._st, self._mus, self._buf,
+            self._z_fr, self._z_fa, self._z_dr,
+        )  # fmt: skip
 
     @property
     def n_samples_done(self) -> int:
@@ -655,13 +760,7 @@ class VirtualSubject:
         if self.fs_hz is None:
             raise UserInputError("call start() before asking for the cycles")
         self.schedule.cover_time(t_s)
-        return self._cycles(-math.inf, t_s)
-
-    def _cycles(self, t0_s: float, t1_s: float) -> list[tuple[float, float, int]]:
-        """Scheduled pulses with t0_s <= onset < t1_s as (onset_s, offset_s, direction)."""
-        tab = self.schedule.table
-        sel = (tab[:, ONSET] >= t0_s) & (tab[:, ONSET] < t1_s)
-        return [(float(r[ONSET]), float(r[RELEASE_END]), int(r[DIRECTION])) for r in tab[sel]]
+        return _cycles_in(self.schedule.table, -math.inf, t_s)
 
     def pulse_end_s(self, n_cycles: int) -> float:
         """Offset (s, end of the release) of the ``n_cycles``-th intended pulse of the run."""
@@ -683,20 +782,29 @@ class VirtualSubject:
         if qd is not None and not self.closed_loop:
             raise UserInputError("qd is taken in closed loop only: start(fs_hz, closed_loop=True)")
         i0, fs = self.n_samples_done, self.fs_hz
-        self.schedule.cover_time((i0 + n) / fs)
-        cycles = self._cycles(i0 / fs, (i0 + n) / fs)
-        sched = np.ascontiguousarray(self.schedule.table)
+        t_end = (i0 + n) / fs
+        if t_end >= self._horizon_s:
+            self._cover(t_end)
+        cycles = _cycles_in(self._sched, i0 / fs, t_end)
         if self.closed_loop:
-            return self._closed_loop_block(n, qd, sched, cycles)
-        w = np.empty((n, N_WHITE))
-        w[:, :N_PHYS] = self._rng_phys.standard_normal((n, N_PHYS))
-        w[:, N_PHYS:] = self._rng_sensor.standard_normal((n, 3))
+            v = _joint_velocities(qd, n)
+            out = np.empty((n, N_OUT_MUSCLE))
+            closed_loop_block(*self._args, self._noise.take(n), v, out)
+            cols = lambda c, k: np.ascontiguousarray(out[:, c : c + k])  # noqa: E731
+            return ClosedLoopRecording(
+                fs_hz=fs,
+                t=np.arange(i0, i0 + n) / fs,
+                emg=cols(O_EMG, 3),
+                tau_muscle=cols(O_TAU, 3),
+                drive=cols(O_DRIVE, N_MUS),
+                activation=cols(O_ACT, N_MUS),
+                fatigue=cols(O_FATIGUE, N_EMG),
+                intended_torque=cols(O_INTENDED, 3),
+                intent_direction=out[:, O_DIRECTION].astype(np.int64),
+                cycles=cycles,
+            )
         out = np.empty((n, N_OUT))
-        subject_block(
-            self._par, self._mp, self._chp, self._xtalk, self._ftp, sched,
-            self._sos_fr, self._sos_fa, self._sos_dr, self._st, self._mus, self._buf,
-            self._z_fr, self._z_fa, self._z_dr, w, out,
-        )  # fmt: skip
+        subject_block(*self._args, self._noise.take(n), out)
         col = lambda c: np.ascontiguousarray(out[:, c : c + 3])  # noqa: E731
         return SubjectRecording(
             fs_hz=fs,
@@ -714,64 +822,49 @@ class VirtualSubject:
             geometry=self.setup.geometry,
         )
 
-    def _closed_loop_block(self, n: int, qd, sched: np.ndarray, cycles: list) -> ClosedLoopRecording:
-        v = np.zeros((n, 3))
-        if qd is not None:
-            qd = np.asarray(qd, dtype=np.float64)
-            if qd.shape not in ((3,), (n, 3)):
-                raise UserInputError(f"qd must have shape (3,) or ({n}, 3) (joint velocities, rad/s), got {qd.shape}")
-            v[:] = qd
-            if not np.isfinite(v).all():
+    def _tick(self, qd) -> int:
+        """Run the next sample into the output row ``_row`` (the per-sample kernel on
+        preallocated buffers: the numbers of ``process_block(1, qd)``); returns its index."""
+        if self.fs_hz is None:
+            raise UserInputError("call start() before step() or process_block()")
+        i = int(self._st[S_I])
+        t_end = (i + 1) / self.fs_hz
+        if t_end >= self._horizon_s:
+            self._cover(t_end)
+        if not self.closed_loop:
+            if qd is not None:
+                raise UserInputError("qd is taken in closed loop only: start(fs_hz, closed_loop=True)")
+            subject_tick(*self._args, self._noise.row(), self._row)
+            return i
+        if qd is None:
+            v = self._zero3
+        elif type(qd) is np.ndarray and qd.dtype is _F64 and qd.shape == (3,):
+            x, y, z = qd.tolist()
+            if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
                 raise UserInputError("qd must be finite (joint velocities, rad/s)")
-        i0, fs = self.n_samples_done, self.fs_hz
-        w = self._rng_phys.standard_normal((n, N_PHYS))
-        out = np.empty((n, N_OUT_MUSCLE))
-        closed_loop_block(
-            self._par, self._mp, self._chp, self._xtalk, sched,
-            self._sos_fr, self._sos_fa, self._sos_dr, self._st, self._mus, self._buf,
-            self._z_fr, self._z_fa, self._z_dr, w, v, out,
-        )  # fmt: skip
-        cols = lambda c, k: np.ascontiguousarray(out[:, c : c + k])  # noqa: E731
-        return ClosedLoopRecording(
-            fs_hz=fs,
-            t=np.arange(i0, i0 + n) / fs,
-            emg=cols(O_EMG, 3),
-            tau_muscle=cols(O_TAU, 3),
-            drive=cols(O_DRIVE, N_MUS),
-            activation=cols(O_ACT, N_MUS),
-            fatigue=cols(O_FATIGUE, N_EMG),
-            intended_torque=cols(O_INTENDED, 3),
-            intent_direction=out[:, O_DIRECTION].astype(np.int64),
-            cycles=cycles,
-        )
+            v = qd
+        else:
+            v = _joint_velocities(qd, 1)[0]
+        closed_loop_tick(*self._args, self._noise.row(), v, self._row)
+        return i
 
     def step(self, qd: np.ndarray | None = None) -> SubjectSample | ClosedLoopSample:
-        """The next sample (a ``process_block`` of length 1); ``qd`` (3, rad/s) in closed loop."""
-        r = self.process_block(1, qd)
+        """The next sample, the numbers of a ``process_block`` of length 1; ``qd`` (3, rad/s) in
+        closed loop. The sample's arrays are views of its own copy of the output row."""
+        i = self._tick(qd)
+        fs = self.fs_hz
         if self.closed_loop:
-            return ClosedLoopSample(
-                t=float(r.t[0]),
-                emg=r.emg[0],
-                tau_muscle=r.tau_muscle[0],
-                drive=r.drive[0],
-                activation=r.activation[0],
-                fatigue=r.fatigue[0],
-                intended_torque=r.intended_torque[0],
-                intent_direction=int(r.intent_direction[0]),
-                cycles=r.cycles,
-            )
-        return SubjectSample(
-            t=float(r.t[0]),
-            emg=r.emg[0],
-            force_sensor=r.force_sensor[0],
-            q=r.q[0],
-            tau_muscle=r.tau_muscle[0],
-            handle_force=float(r.handle_force[0]),
-            force_true=r.force_true[0],
-            drive=r.drive[0],
-            activation=r.activation[0],
-            fatigue=r.fatigue[0],
-        )
+            return ClosedLoopSample(i / fs, self._row.copy(), self._sched, (i + 1) / fs)
+        return SubjectSample(i / fs, self._row.copy())
+
+    def step_arrays(self, qd: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, int]:
+        """Closed loop: the next sample as (emg (3,) V, tau_muscle (3,) N m, intent_direction), the
+        numbers of :meth:`step`; the arrays are views of a buffer the next call overwrites, so copy
+        what you keep."""
+        if self.fs_hz is not None and not self.closed_loop:
+            raise UserInputError("step_arrays is the closed-loop step: start(fs_hz, closed_loop=True)")
+        self._tick(qd)
+        return self._emg_out, self._tau_out, int(self._row[O_DIRECTION])
 
     def simulate(
         self,

@@ -22,7 +22,6 @@ from pydantic import Field, model_validator
 
 from ..validated import ValidatedModel
 
-ConfigModel = ValidatedModel  # TEMP alias until subject/virtual.py imports ValidatedModel
 
 # Columns of the schedule table (one row per cycle), times in s from the start of the run.
 ONSET, RISE_END, HOLD_END, RELEASE_END, PERIOD_END, DRIVE_PEAK, MUSCLE, DIRECTION = range(8)

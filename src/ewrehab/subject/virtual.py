@@ -32,10 +32,11 @@ from scipy import signal
 
 from ..errors import UserInputError
 from ..sensing.emg_filter import sos_tick
+from ..validated import ValidatedModel
 from ..sensing.force_torque import P_WEIGHT as FT_WEIGHT
 from ..sensing.force_torque import ForceTorqueConverter, HandleGeometry, elbow_lever_m, pack_params, pose_into
 from .protocol import DIRECTION, DRIVE_PEAK, HOLD_END, JOINTS, MUSCLE, MUSCLE_JOINT, MUSCLE_SIGN, MUSCLES, ONSET
-from .protocol import PERIOD_END, RELEASE_END, RISE_END, ConfigModel, ProtocolConfig, PulseSchedule
+from .protocol import PERIOD_END, RELEASE_END, RISE_END, ProtocolConfig, PulseSchedule
 
 N_EMG, N_MUS = 3, 6
 EMG_CHANNELS = MUSCLES[:N_EMG]  # biceps, pronator teres, supinator: one sEMG channel each
@@ -74,7 +75,7 @@ def _u(rng: np.random.Generator, lo: float, hi: float, n: int | None = None):
     return float(x) if n is None else tuple(float(v) for v in x)
 
 
-class SubjectParams(ConfigModel):
+class SubjectParams(ValidatedModel):
     """Everything about the person (and their electrodes) that differs between subjects.
 
     Per-muscle tuples are ordered (biceps, pronator teres, supinator), the ``torque_only_*``
@@ -165,7 +166,7 @@ class SubjectParams(ConfigModel):
         return cls(**drawn)
 
 
-class SetupConfig(ConfigModel):
+class SetupConfig(ValidatedModel):
     """The lab: handle geometry, mains frequency and the force sensor (not drawn per subject)."""
 
     geometry: HandleGeometry = Field(default_factory=HandleGeometry)

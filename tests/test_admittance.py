@@ -198,3 +198,16 @@ def test_invalid_parameters_and_inputs_raise_user_input_error():
         f.update(np.zeros(2), DT)
     with pytest.raises(UserInputError):
         f.process_block(np.zeros((5, 2)), DT)
+
+
+def test_update_returns_fresh_arrays_and_checks_every_new_period():
+    f = AdmittanceFilter(AdmittanceParams(), theta0=np.array([-1.0, 0.0, 0.0]))
+    g = AdmittanceFilter(AdmittanceParams(), theta0=np.array([-1.0, 0.0, 0.0]))
+    refs = [f.update(np.array([0.5, 0.1, 0.0]), DT) for _ in range(3)]
+    assert refs[0].q[0] < refs[1].q[0] < refs[2].q[0]  # earlier references are not overwritten
+    for r in refs:
+        np.testing.assert_array_equal(r.q, g.update([0.5, 0.1, 0], np.float64(DT)).q)  # list, numpy scalar dt
+    with pytest.raises(UserInputError):
+        f.update(np.zeros(3), 0.2)  # a new period is checked though DT passed before
+    with pytest.raises(UserInputError):
+        f.update(np.zeros(3), float("nan"))

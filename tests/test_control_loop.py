@@ -67,3 +67,38 @@ def test_motion_delays_from_drive_onset_to_velocity_onset():
     log = SessionLog(t, z, qd, z, z, z, z, z, z, z, z, np.zeros(5000, dtype=int), z)
     d = motion_delays(log, 0, [(1.0, 1.7, 1), (3.0, 3.6, -1), (4.9, 5.2, 1)], fs)
     assert d == [(1, 0.25), (-1, 0.1)]  # the last pulse runs past the log and is dropped
+
+
+def test_deadband_kernel_is_the_numpy_formula_bit_for_bit():
+    rng = np.random.default_rng(0)
+    f = np.concatenate([rng.normal(0.0, 4.0, 500), [2.0, -2.0, 0.0, -0.0, np.nan, np.inf, -np.inf]])
+    lever = rng.uniform(0.0, 0.3, len(f))
+    excess = np.abs(f) - 2.0
+    with np.errstate(invalid="ignore"):
+        expected = np.where(excess > 0.0, np.sign(f) * excess * lever, 0.0)
+        scalar_lever = np.where(excess > 0.0, np.sign(f) * excess * 0.25, 0.0)
+    np.testing.assert_array_equal(deadband_torque(f, lever, 2.0), expected)
+    np.testing.assert_array_equal(deadband_torque(f, 0.25, 2), scalar_lever)  # broadcasting, an int deadband
+
+
+@pytest.mark.parametrize("channels", [JOINT_CHANNELS, {2: 0, 0: 2}, {1: -1}, {}])
+def test_tick_gathers_each_joints_channel_and_deadbands_it(plant, channels):
+    geom = plant.params.geometry
+    chain, twin = robot_chain(ChainConfig(gain=1.0), geom), robot_chain(ChainConfig(gain=1.0), geom)
+    ctl = PD(model=plant.nominal_model(seed=0))
+    loop = CompliantLoop(chain, AdmittanceFilter(AdmittanceParams(), Q0), ctl, channels)
+    loop.reset(Q0)
+    lay, joints = twin.layout, sorted(channels)
+    chans = [channels[j] for j in joints]
+    rng = np.random.default_rng(1)
+    for _ in range(300):
+        f_sensor, q = rng.normal(0.0, 8.0, 3), Q0 + rng.normal(0.0, 0.05, 3)
+        loop.tick(np.zeros(3), f_sensor, q, np.zeros(3), 1e-3)
+        out = twin.step(np.zeros(3), f_sensor=f_sensor, q=q)
+        for name, key in (("fused", "fused"), ("measured", "f_measured")):
+            want = np.zeros(3)
+            want[joints] = out[lay[key]][chans]
+            np.testing.assert_array_equal(getattr(loop, name), want)
+        want = np.zeros(3)
+        want[joints] = deadband_torque(out[lay["fused"]][chans], out[lay["lever"]][chans], 2.0)
+        np.testing.assert_array_equal(loop.tau_h, want)

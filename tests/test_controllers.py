@@ -4,6 +4,7 @@ from scipy.interpolate import RegularGridInterpolator
 
 from ewrehab.control.controllers import DESMC, PD, DESMCParams, PDParams
 from ewrehab.control.fuzzy_pid import AFPID, CLASSIC_RULES, AFPIDParams, fuzzy_infer
+from ewrehab.control.plant import nominal_model
 from ewrehab.control.rigid import RigidArm, simulate, sine_reference
 from ewrehab.control.types import JointState, Reference
 from ewrehab.errors import UserInputError
@@ -170,3 +171,45 @@ def test_every_controller_tracks_a_sine_on_the_rigid_model_at_1khz():
     assert np.all(res["DESMC"][0] < 0.06)
     # the ordering of Table 2: DE-SMC < AF-PID < PD in mean absolute error, every joint
     assert np.all(res["DESMC"][1] < res["AFPID"][1]) and np.all(res["AFPID"][1] < res["PD"][1])
+
+
+class Delegate:
+    """The same model behind the DynamicsModel protocol only, so controllers take the generic path."""
+
+    def __init__(self, model):
+        self.model = model
+
+    def mass(self, q):
+        return self.model.mass(q)
+
+    def coriolis(self, q, qd):
+        return self.model.coriolis(q, qd)
+
+    def gravity(self, q):
+        return self.model.gravity(q)
+
+
+@pytest.mark.parametrize("cls", [PD, DESMC, AFPID])
+def test_fused_arm_dynamics_path_equals_the_model_protocol_path(cls):
+    arm = nominal_model(0.2, seed=1)
+    fused, generic, lists = cls(model=arm), cls(model=Delegate(arm)), cls(model=arm)
+    rng = np.random.default_rng(4)
+    kept = []
+    for _ in range(300):
+        st = JointState(rng.uniform(-1.5, 0.5, 3), rng.normal(0.0, 2.0, 3))
+        ref = Reference(st.q + rng.normal(0.0, 0.05, 3), rng.normal(0.0, 2.0, 3), rng.normal(0.0, 20.0, 3))
+        u = fused.update(st, ref, DT)
+        np.testing.assert_array_equal(u, generic.update(st, ref, DT))
+        as_lists = JointState(st.q.tolist(), st.qd.tolist()), Reference(*(x.tolist() for x in (ref.q, ref.qd, ref.qdd)))
+        np.testing.assert_array_equal(u, lists.update(*as_lists, DT))
+        for name in ("last_s", "last_tau_c", "z", "last_gains"):
+            if hasattr(fused, name):
+                np.testing.assert_array_equal(getattr(fused, name), getattr(generic, name))
+        kept.append((u, u.copy()))
+    assert all(np.array_equal(a, b) for a, b in kept)  # each update returns a fresh array
+    bad = JointState(np.array([np.nan, 0.0, 0.0]), np.zeros(3))
+    with pytest.raises(UserInputError):
+        fused.update(bad, REF, DT)
+    if cls is DESMC:
+        with pytest.raises(UserInputError):
+            fused.update(JointState(np.zeros(3), np.array([0.0, np.inf, 0.0])), REF, DT)

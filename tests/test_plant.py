@@ -11,12 +11,19 @@ import numpy as np
 import pytest
 
 from ewrehab.control.plant import (
+    N_DWS,
     ArmDynamics,
     ArmPlant,
     LinkParams,
     PlantOutput,
     PlantParams,
     build_mjmodel,
+    coriolis_into,
+    coriolis_into_ws,
+    gravity_into,
+    gravity_into_ws,
+    mass_into,
+    mass_into_ws,
     nominal_model,
     true_model,
 )
@@ -438,3 +445,37 @@ def test_link_params_reject_negative_mass_inertia_and_non_rigid_inertia():
         LinkParams(mass_kg=1.0, inertia_kgm2=(1e-3, 1e-3, 3e-3))  # triangle inequality
     with pytest.raises(UserInputError):
         LinkParams(mass_kg=1.0, com_m=(0.0, 0.0, 250.0), inertia_kgm2=(1e-3, 1e-3, 1e-3))  # mm?
+
+
+def test_dynamics_kernels_with_scratch_equal_the_allocating_ones():
+    par = nominal_model(0.2, seed=3)._par
+    ws = np.full((N_DWS, 3, 3), np.nan)  # dirty scratch, reused across kernels and calls
+    rng = np.random.default_rng(7)
+    for _ in range(200):
+        q, qd = rng.uniform(-2.0, 2.0, 3), rng.normal(0.0, 3.0, 3)
+        for alloc, scratch, args, shape in ((mass_into, mass_into_ws, (q,), (3, 3)),
+                                            (coriolis_into, coriolis_into_ws, (q, qd), (3, 3)),
+                                            (gravity_into, gravity_into_ws, (q,), (3,))):
+            a, b = np.empty(shape), np.empty(shape)
+            alloc(par, *args, a)
+            scratch(par, *args, b, ws)
+            np.testing.assert_array_equal(a, b)
+
+
+def test_step_fast_is_step_without_the_copies():
+    p = PlantParams(sensor_noise_n=0.3, sensor_resolution_n=0.01)
+    a, b = ArmPlant(p, seed=5), ArmPlant(p, seed=5)
+    rng = np.random.default_rng(2)
+    kept, buf = [], None
+    for i in range(4200):  # across a refill of the 4096-row noise block
+        tm, tmus = rng.normal(0.0, 2.0, 3), rng.normal(0.0, 0.5, 3)
+        td = rng.normal(0.0, 0.1, 3) if i % 3 else None
+        out = a.step(tm, tmus, td)
+        o = b.step_fast(tm, tmus, td)
+        assert buf is None or o is buf  # one reused buffer
+        buf = o
+        np.testing.assert_array_equal(o, np.array([out.q, out.qd, out.q_human, out.qd_human, out.tau_cuff, out.f_sensor,
+                                                   out.tau_motor_applied]))
+        assert b.t == out.t
+        kept.append((out, out.f_sensor.copy()))
+    assert all(np.array_equal(out.f_sensor, f) for out, f in kept)  # step's arrays are the caller's

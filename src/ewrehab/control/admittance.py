@@ -261,6 +261,9 @@ def rule_tick(par: np.ndarray, q: np.ndarray, qd: np.ndarray, tau_h: np.ndarray,
         out[0, j], out[1, j], out[2, j] = s[S_Q], s[S_V], s[S_A]
 
 
+_F64 = np.dtype(np.float64)
+
+
 def _check_dt(dt: float) -> float:
     dt = float(dt)
     if not 0.0 < dt <= 0.1:
@@ -309,7 +312,7 @@ class AdmittanceFilter:
     def __init__(self, params: AdmittanceParams | None = None, theta0: np.ndarray | None = None) -> None:
         self.params = AdmittanceParams() if params is None else params
         self._par = self.params.pack()
-        self._out = np.empty((3, 3))
+        self._dt = math.nan  # the last control period that passed _check_dt
         self.reset(np.zeros(3) if theta0 is None else theta0)
 
     def reset(self, theta0: np.ndarray, anchor: np.ndarray | None = None) -> None:
@@ -334,9 +337,13 @@ class AdmittanceFilter:
         return Reference(self._st[:, S_Q].copy(), self._st[:, S_V].copy(), self._st[:, S_A].copy())
 
     def update(self, tau_h: np.ndarray, dt: float) -> Reference:
-        admittance_tick(self._par, self._st, _vec3(tau_h, "tau_h"), self.theta_0, _check_dt(dt), self._out)
-        o = self._out
-        return Reference(o[0].copy(), o[1].copy(), o[2].copy())
+        if dt != self._dt:
+            self._dt = _check_dt(dt)
+        if not (type(tau_h) is np.ndarray and tau_h.dtype is _F64 and tau_h.shape == (3,)):
+            tau_h = _vec3(tau_h, "tau_h")
+        o = np.empty((3, 3))  # fresh each period: the Reference's arrays are the caller's to keep
+        admittance_tick(self._par, self._st, tau_h, self.theta_0, self._dt, o)
+        return Reference(o[0], o[1], o[2])
 
     def process_block(self, tau_h: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """n periods; returns θ_d, θ̇_d, θ̈_d, each (n, 3)."""

@@ -7,6 +7,11 @@ vectors (elbow, wrist, radioulnar), and exposes its tunable gains uniformly for 
 ``tunable()`` lists ``(name, lo, hi)``, ``get_gains()`` returns the flat vector in that order,
 ``with_gains(v)`` a copy with new gains, ``from_vector(v, **fixed)`` builds one from scratch.
 The output torque is not saturated: saturation belongs to the plant.
+
+When the model is the plant's :class:`~ewrehab.control.plant.ArmDynamics` and the inputs are
+float64 (3,) arrays, one njit kernel per update computes the model terms (``*_into_ws`` with the
+controller's preallocated scratch) and the control law; any other model goes through the
+:class:`~ewrehab.control.types.DynamicsModel` methods. Both paths give the same numbers.
 """
 
 from __future__ import annotations
@@ -18,7 +23,14 @@ from numba import njit
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, ValidationError, model_validator
 
 from ..errors import UserInputError
+from .plant import N_DWS, ArmDynamics, _arg3, _finite3, coriolis_into_ws, gravity_into_ws, mass_into_ws
 from .types import JOINTS, DynamicsModel, JointState, Reference
+
+_ND = np.ndarray
+_F64 = np.dtype(np.float64)
+# controller scratch (N_CWS, 3, 3): the dynamics kernels' N_DWS blocks, then M, C and G (row 0)
+_WS_M, _WS_C, _WS_G = N_DWS, N_DWS + 1, N_DWS + 2
+N_CWS = N_DWS + 3
 
 
 def _as_vec3(v: Any) -> Any:
@@ -131,6 +143,13 @@ def _vec(x: np.ndarray) -> np.ndarray:
     return np.asarray(x, dtype=np.float64)
 
 
+def _vec3s(a: Any, b: Any, c: Any, d: Any) -> bool:
+    """True when a, b, c, d are float64 ndarrays of shape (3,) (the kernels take them as they are)."""
+    return (type(a) is _ND and type(b) is _ND and type(c) is _ND and type(d) is _ND
+            and a.dtype is _F64 and b.dtype is _F64 and c.dtype is _F64 and d.dtype is _F64
+            and a.shape == b.shape == c.shape == d.shape == (3,))
+
+
 # --------------------------------------------------------------------------------------- PD
 class PDParams(GainParams):
     """PD gains per joint: ``kp`` N*m/rad, ``kd`` N*m*s/rad; optional gravity compensation."""
@@ -144,6 +163,29 @@ class PDParams(GainParams):
     gravity_compensation: bool = True
 
 
+@njit(cache=True, nogil=True)
+def pd_tick(kp: np.ndarray, kd: np.ndarray, q: np.ndarray, qd: np.ndarray, q_d: np.ndarray, qd_d: np.ndarray,
+            g: np.ndarray, grav: bool, tau: np.ndarray) -> None:
+    """``tau = Kp e + Kd de`` (N*m), plus ``g`` (3, N*m) when ``grav``, for 3 joints."""
+    for j in range(3):
+        tau[j] = kp[j] * (q_d[j] - q[j]) + kd[j] * (qd_d[j] - qd[j])
+        if grav:
+            tau[j] += g[j]
+
+
+@njit(cache=True, nogil=True)
+def pd_arm_tick(mpar: np.ndarray, ws: np.ndarray, kp: np.ndarray, kd: np.ndarray, q: np.ndarray, qd: np.ndarray,
+                q_d: np.ndarray, qd_d: np.ndarray, tau: np.ndarray) -> bool:
+    """:func:`pd_tick` with G(q) of the ArmDynamics parameters ``mpar`` (``gravity_into_ws``);
+    ``ws`` (N_CWS, 3, 3) scratch. False (nothing written) if q is not finite."""
+    if not _finite3(q):
+        return False
+    G = ws[_WS_G, 0]
+    gravity_into_ws(mpar, q, G, ws)
+    pd_tick(kp, kd, q, qd, q_d, qd_d, G, True, tau)
+    return True
+
+
 class PD(TunableController):
     """``tau = Kp e + Kd de (+ G(q))``, e = q_d - q, de = qd_d - qd (the reference velocity, no
     numerical differentiation)."""
@@ -155,18 +197,28 @@ class PD(TunableController):
         p = self.params
         if p.gravity_compensation and model is None:
             raise UserInputError("PD gravity compensation needs a model (pass model= or gravity_compensation=False)")
-        self._kp = np.array(p.kp)
-        self._kd = np.array(p.kd)
+        self._kp = np.array(p.kp, dtype=np.float64)
+        self._kd = np.array(p.kd, dtype=np.float64)
         self._grav = p.gravity_compensation
+        self._g0 = np.zeros(3)
+        self._ws = np.empty((N_CWS, 3, 3))
 
     def reset(self) -> None:
         """PD has no internal state."""
 
     def update(self, state: JointState, ref: Reference, dt: float) -> np.ndarray:
-        q = _vec(state.q)
-        tau = self._kp * (_vec(ref.q) - q) + self._kd * (_vec(ref.qd) - _vec(state.qd))
-        if self._grav:
-            tau += self.model.gravity(q)
+        q, qd, q_d, qd_d = state.q, state.qd, ref.q, ref.qd
+        if not _vec3s(q, qd, q_d, qd_d):
+            q, qd, q_d, qd_d = _arg3(q, "q"), _arg3(qd, "qd"), _arg3(q_d, "q_d"), _arg3(qd_d, "qd_d")
+        tau = np.empty(3)
+        m = self.model
+        if not self._grav:
+            pd_tick(self._kp, self._kd, q, qd, q_d, qd_d, self._g0, False, tau)
+        elif type(m) is ArmDynamics:
+            if not pd_arm_tick(m._par, self._ws, self._kp, self._kd, q, qd, q_d, qd_d, tau):
+                raise UserInputError("q must be finite")
+        else:
+            pd_tick(self._kp, self._kd, q, qd, q_d, qd_d, _arg3(m.gravity(q), "G(q)"), True, tau)
         return tau
 
 
@@ -217,6 +269,26 @@ def desmc_tick(par: np.ndarray, alpha: float, beta: float, M: np.ndarray, C: np.
         u[i] = acc
 
 
+@njit(cache=True, nogil=True)
+def desmc_arm_tick(mpar: np.ndarray, ws: np.ndarray, par: np.ndarray, alpha: float, beta: float, q: np.ndarray,
+                   qd: np.ndarray, q_d: np.ndarray, qd_d: np.ndarray, qdd_d: np.ndarray, out: np.ndarray) -> int:
+    """:func:`desmc_tick` with M̄, C̄, Ḡ of the ArmDynamics parameters ``mpar`` (``mass_into_ws``,
+    ``coriolis_into_ws``, ``gravity_into_ws``); ``ws`` (N_CWS, 3, 3) scratch; ``out`` (3, 3) rows s, τ_c, u.
+    Returns 0, or 1 if q is not finite, 2 if qd is not (nothing written then)."""
+    if not _finite3(q):
+        return 1
+    if not _finite3(qd):
+        return 2
+    M = ws[_WS_M]
+    C = ws[_WS_C]
+    G = ws[_WS_G, 0]
+    mass_into_ws(mpar, q, M, ws)
+    coriolis_into_ws(mpar, q, qd, C, ws)
+    gravity_into_ws(mpar, q, G, ws)
+    desmc_tick(par, alpha, beta, M, C, G, q, qd, q_d, qd_d, qdd_d, out[0], out[1], out[2])
+    return 0
+
+
 class DESMC(TunableController):
     """Sliding-mode controller with the double exponential reaching law (Eqs 19-25).
 
@@ -235,6 +307,7 @@ class DESMC(TunableController):
         self._par = np.ascontiguousarray([p.lam, p.lam if p.omega is None else p.omega, p.k1, p.k2, p.k3],
                                          dtype=np.float64)
         self._alpha, self._beta = float(p.alpha), float(p.beta)
+        self._ws = np.empty((N_CWS, 3, 3))
         self.reset()
 
     def reset(self) -> None:
@@ -243,8 +316,17 @@ class DESMC(TunableController):
         self.last_tau_c = np.zeros(3)
 
     def update(self, state: JointState, ref: Reference, dt: float) -> np.ndarray:
-        q, qd = _vec(state.q), _vec(state.qd)
         m = self.model
+        q, qd, q_d, qd_d, qdd_d = state.q, state.qd, ref.q, ref.qd, ref.qdd
+        if (type(m) is ArmDynamics and _vec3s(q, qd, q_d, qd_d)
+                and type(qdd_d) is _ND and qdd_d.dtype is _F64 and qdd_d.shape == (3,)):
+            out = np.empty((3, 3))
+            err = desmc_arm_tick(m._par, self._ws, self._par, self._alpha, self._beta, q, qd, q_d, qd_d, qdd_d, out)
+            if err:
+                raise UserInputError("q must be finite" if err == 1 else "q and qd must be finite")
+            self.last_s, self.last_tau_c = out[0], out[1]
+            return out[2]
+        q, qd = _vec(q), _vec(qd)
         s, tau_c, u = np.empty(3), np.empty(3), np.empty(3)
         desmc_tick(self._par, self._alpha, self._beta, _vec(m.mass(q)), _vec(m.coriolis(q, qd)), _vec(m.gravity(q)),
                    q, qd, _vec(ref.q), _vec(ref.qd), _vec(ref.qdd), s, tau_c, u)

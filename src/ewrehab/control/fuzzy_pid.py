@@ -31,7 +31,8 @@ import numpy as np
 from numba import njit
 
 from ..errors import UserInputError
-from .controllers import GainParams, NonNegVec3, PosVec3, TunableController
+from .controllers import _WS_G, N_CWS, GainParams, NonNegVec3, PosVec3, TunableController, _vec3s
+from .plant import ArmDynamics, _finite3, gravity_into_ws
 from .types import DynamicsModel, JointState, Reference
 
 LABELS = ("NB", "NM", "NS", "ZO", "PS", "PM", "PB")
@@ -122,6 +123,20 @@ def afpid_tick(par: np.ndarray, rules: np.ndarray, z: np.ndarray, q: np.ndarray,
         tau[j] = kp * e + z[j] + kd * ed + g[j]
 
 
+@njit(cache=True, nogil=True)
+def afpid_arm_tick(mpar: np.ndarray, ws: np.ndarray, par: np.ndarray, rules: np.ndarray, z: np.ndarray,
+                   q: np.ndarray, qd: np.ndarray, q_d: np.ndarray, qd_d: np.ndarray, dt: float, gains: np.ndarray,
+                   tau: np.ndarray) -> bool:
+    """:func:`afpid_tick` with Ḡ(q) of the ArmDynamics parameters ``mpar`` (``gravity_into_ws``);
+    ``ws`` (N_CWS, 3, 3) scratch. False (nothing changed) if q is not finite."""
+    if not _finite3(q):
+        return False
+    g = ws[_WS_G, 0]
+    gravity_into_ws(mpar, q, g, ws)
+    afpid_tick(par, rules, z, q, qd, q_d, qd_d, g, dt, gains, tau)
+    return True
+
+
 class AFPIDParams(GainParams):
     """AF-PID parameters per joint.
 
@@ -171,6 +186,7 @@ class AFPID(TunableController):
         self._par = np.ascontiguousarray(np.array([getattr(p, c) for c in cols]).T)
         self._grav = p.gravity_compensation
         self._g0 = np.zeros(3)
+        self._ws = np.empty((N_CWS, 3, 3))
         self.last_gains = np.zeros((3, 3))
         self.reset()
 
@@ -182,6 +198,13 @@ class AFPID(TunableController):
         self.z = np.zeros(3)
 
     def update(self, state: JointState, ref: Reference, dt: float) -> np.ndarray:
+        m = self.model
+        if self._grav and type(m) is ArmDynamics and _vec3s(state.q, state.qd, ref.q, ref.qd):
+            tau = np.empty(3)
+            if not afpid_arm_tick(m._par, self._ws, self._par, self.rules, self.z, state.q, state.qd, ref.q, ref.qd,
+                                  float(dt), self.last_gains, tau):
+                raise UserInputError("q must be finite")
+            return tau
         q = np.asarray(state.q, dtype=np.float64)
         g = self.model.gravity(q) if self._grav else self._g0
         tau = np.empty(3)

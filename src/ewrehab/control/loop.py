@@ -13,6 +13,7 @@ from __future__ import annotations
 from typing import Protocol
 
 import numpy as np
+from numba import njit, vectorize
 
 from ..fusion.chain import IntentionChain
 from .types import Controller, JointState, Reference
@@ -46,17 +47,56 @@ class TrajectorySource:
         return Reference(self.q[i], self.qd[i], self.qdd[i])
 
 
+@njit(cache=True, nogil=True)
+def handle_deadband(f: float, lever: float, deadband_n: float) -> float:
+    """Joint torque (N*m) from a fused handle force f (N) at lever (m): zero inside +-deadband_n,
+    ``sign(f) (|f| - deadband_n) lever`` outside (continuous)."""
+    excess = abs(f) - deadband_n
+    if not excess > 0.0:
+        return 0.0
+    sg = 1.0 if f > 0.0 else (-1.0 if f < 0.0 else 0.0)
+    return sg * excess * lever
+
+
+@vectorize(["float64(float64, float64, float64)"], cache=True)
+def _deadband_ufunc(f: float, lever: float, deadband_n: float) -> float:
+    return handle_deadband(f, lever, deadband_n)
+
+
 def deadband_torque(fused_n: np.ndarray, lever_m: np.ndarray, deadband_n: float) -> np.ndarray:
-    """Joint torques (N*m) from fused handle forces (N): zero inside +-deadband, continuous outside."""
-    excess = np.abs(fused_n) - deadband_n
-    return np.where(excess > 0.0, np.sign(fused_n) * excess * lever_m, 0.0)
+    """Joint torques (N*m) from fused handle forces (N): zero inside +-deadband, continuous outside
+    (:func:`handle_deadband` elementwise, numpy broadcasting)."""
+    return _deadband_ufunc(fused_n, lever_m, deadband_n)
+
+
+# Columns of CompliantLoop's gather table: joint, and the chain-output indices of its channel's
+# fused force, lever and measured force.
+G_JOINT, G_FUSED, G_LEVER, G_MEAS = range(4)
+
+
+@njit(cache=True, nogil=True)
+def interaction_tick(out: np.ndarray, gather: np.ndarray, deadband_n: float, buf: np.ndarray) -> None:
+    """Per joint (``gather`` rows, ``G_*`` columns) pick the channel's fused and measured force
+    (N) from the chain output ``out`` and deadband the fused one into a joint torque (N*m):
+    ``buf`` (3, 3) rows = fused, measured, tau_h; joints without a channel get zeros."""
+    for r in range(3):
+        for j in range(3):
+            buf[r, j] = 0.0
+    for i in range(gather.shape[0]):
+        j = gather[i, G_JOINT]
+        f = out[gather[i, G_FUSED]]
+        buf[0, j] = f
+        buf[1, j] = out[gather[i, G_MEAS]]
+        buf[2, j] = handle_deadband(f, out[gather[i, G_LEVER]], deadband_n)
 
 
 class CompliantLoop:
     """Chain -> deadband -> reference source -> controller, one :meth:`tick` per control period.
 
     ``joint_channels`` maps each joint index (0 elbow, 1 wrist, 2 radioulnar) to the chain's
-    fused channel that drives it; joints without a channel get no interaction torque.
+    fused channel that drives it; joints without a channel get no interaction torque. After each
+    tick ``fused`` and ``measured`` (N) hold the joints' channel forces, ``tau_h`` (N*m) the
+    deadbanded interaction torque (arrays updated in place) and ``ref`` the reference.
     """
 
     def __init__(self, chain: IntentionChain, reference: ReferenceSource, controller: Controller,
@@ -70,6 +110,12 @@ class CompliantLoop:
         self._chans = np.array([self.joint_channels[j] for j in self._joints], dtype=np.int64)
         lay = chain.layout
         self._fused, self._lever, self._meas = lay["fused"], lay["lever"], lay["f_measured"]
+        # flat indices into the chain output (negative indices resolved as numpy would; bad ones raise here)
+        m = self._fused.stop - self._fused.start
+        joints, chans = np.arange(3)[self._joints], np.arange(m)[self._chans]
+        self._gather = np.ascontiguousarray(np.stack(
+            [joints, self._fused.start + chans, self._lever.start + chans, self._meas.start + chans], axis=1),
+            dtype=np.int64)
         self.reset(np.zeros(3))
 
     def reset(self, q0: np.ndarray) -> None:
@@ -77,9 +123,8 @@ class CompliantLoop:
         self.chain.reset()
         self.reference.reset(np.asarray(q0, dtype=np.float64))
         self.controller.reset()
-        self.tau_h = np.zeros(3)
-        self.fused = np.zeros(3)
-        self.measured = np.zeros(3)
+        self._buf = np.zeros((3, 3))
+        self.fused, self.measured, self.tau_h = self._buf[0], self._buf[1], self._buf[2]
         self.ref = Reference(np.asarray(q0, dtype=np.float64).copy(), np.zeros(3), np.zeros(3))
 
     def tare(self, emg_rest: np.ndarray | None, f_sensor_rest: np.ndarray, q_rest: np.ndarray) -> None:
@@ -89,14 +134,6 @@ class CompliantLoop:
 
     def tick(self, emg: np.ndarray, f_sensor: np.ndarray, q: np.ndarray, qd: np.ndarray, dt: float) -> np.ndarray:
         """One control period: sEMG (k,) V, sensor force (3,) N, joint state (rad, rad/s) -> motor torque (3,) N*m."""
-        out = self.chain.step(emg, f_sensor=f_sensor, q=q)
-        fused = out[self._fused][self._chans]
-        lever = out[self._lever][self._chans]
-        self.fused[:] = 0.0
-        self.fused[self._joints] = fused
-        self.measured[:] = 0.0
-        self.measured[self._joints] = out[self._meas][self._chans]
-        self.tau_h[:] = 0.0
-        self.tau_h[self._joints] = deadband_torque(fused, lever, self.deadband_n)
+        interaction_tick(self.chain.step(emg, f_sensor=f_sensor, q=q), self._gather, self.deadband_n, self._buf)
         self.ref = self.reference.update(self.tau_h, dt)
         return self.controller.update(JointState(q, qd), self.ref, dt)

@@ -39,9 +39,13 @@ __all__ = [
     "build_mjmodel",
     "true_model",
     "nominal_model",
+    "N_DWS",
     "mass_into",
     "gravity_into",
     "coriolis_into",
+    "mass_into_ws",
+    "gravity_into_ws",
+    "coriolis_into_ws",
     "sensor_reading_into",
 ]
 
@@ -333,15 +337,30 @@ def _jac_col(Z: np.ndarray, X: np.ndarray, P: np.ndarray, k: int, j: int, out: n
     out[2] = Z[j, 0] * r1 - Z[j, 1] * r0
 
 
+# Scratch ``ws`` (N_DWS, 3, 3) of the ``*_into_ws`` dynamics kernels (``*_into`` allocate it): blocks
+# 0-2 the level rotations R, 3 the COM positions X, 4 the joint axes Z, 5 the Jacobian columns J,
+# 6 mass_into's W, row 7[0] the platform origin P, 7[1] coriolis_into's shifted q; 8-10 dM/dq,
+# 11 and 12 M(q + h) and M(q - h) of coriolis_into.
+_W_R, _W_X, _W_Z, _W_J, _W_W, _W_V, _W_D, _W_MP, _W_MM = 0, 3, 4, 5, 6, 7, 8, 11, 12
+N_DWS = 13
+
+
 @njit(cache=True, nogil=True)
 def mass_into(par: np.ndarray, q: np.ndarray, M: np.ndarray) -> None:
-    """Joint-space inertia M(q) (3, 3, kg*m^2) of the rigid robot + arm, armature included."""
-    R = np.empty((3, 3, 3))
-    X = np.empty((3, 3))
-    Z = np.empty((3, 3))
-    P = np.empty(3)
-    J = np.empty((3, 3))
-    W = np.empty((3, 3))
+    """Joint-space inertia M(q) (3, 3, kg*m^2) of the rigid robot + arm, armature included.
+    :func:`mass_into_ws` with its scratch allocated."""
+    mass_into_ws(par, q, M, np.empty((_W_D, 3, 3)))  # it uses the blocks before dM/dq only
+
+
+@njit(cache=True, nogil=True)
+def mass_into_ws(par: np.ndarray, q: np.ndarray, M: np.ndarray, ws: np.ndarray) -> None:
+    """:func:`mass_into` with the scratch ``ws`` (N_DWS, 3, 3) passed in (no allocation)."""
+    R = ws[_W_R:_W_R + 3]
+    X = ws[_W_X]
+    Z = ws[_W_Z]
+    P = ws[_W_V, 0]
+    J = ws[_W_J]
+    W = ws[_W_W]
     _kinematics(par, q, R, X, Z, P)
     for a in range(3):
         for b in range(3):
@@ -374,13 +393,19 @@ def mass_into(par: np.ndarray, q: np.ndarray, M: np.ndarray) -> None:
 
 @njit(cache=True, nogil=True)
 def gravity_into(par: np.ndarray, q: np.ndarray, G: np.ndarray) -> None:
-    """Gravity torque G(q) (3, N*m): the joint torques that hold the rigid robot + arm still."""
-    R = np.empty((3, 3, 3))
-    X = np.empty((3, 3))
-    Z = np.empty((3, 3))
-    P = np.empty(3)
-    J = np.empty(3)
-    _kinematics(par, q, R, X, Z, P)
+    """Gravity torque G(q) (3, N*m): the joint torques that hold the rigid robot + arm still.
+    :func:`gravity_into_ws` with its scratch allocated."""
+    gravity_into_ws(par, q, G, np.empty((_W_D, 3, 3)))  # it uses the blocks before dM/dq only
+
+
+@njit(cache=True, nogil=True)
+def gravity_into_ws(par: np.ndarray, q: np.ndarray, G: np.ndarray, ws: np.ndarray) -> None:
+    """:func:`gravity_into` with the scratch ``ws`` (N_DWS, 3, 3) passed in (no allocation)."""
+    X = ws[_W_X]
+    Z = ws[_W_Z]
+    P = ws[_W_V, 0]
+    J = ws[_W_J, 0]
+    _kinematics(par, q, ws[_W_R:_W_R + 3], X, Z, P)
     for j in range(3):
         acc = 0.0
         for k in range(j, 3):
@@ -397,18 +422,28 @@ _FD_STEP = 1e-5  # central-difference step for dM/dq, rad
 def coriolis_into(par: np.ndarray, q: np.ndarray, qd: np.ndarray, C: np.ndarray) -> None:
     """Coriolis/centrifugal matrix C(q, qd) (3, 3, N*m*s) from the Christoffel symbols of M,
     ``C_kj = sum_i 1/2 (dM_kj/dq_i + dM_ki/dq_j - dM_ij/dq_k) qd_i``. dM/dq by central
-    differences (step 1e-5 rad); dM/dalpha = 0 exactly (M does not depend on the elbow angle)."""
-    D = np.zeros((3, 3, 3))
-    Mp = np.empty((3, 3))
-    Mm = np.empty((3, 3))
-    qq = np.empty(3)
+    differences (step 1e-5 rad); dM/dalpha = 0 exactly (M does not depend on the elbow angle).
+    :func:`coriolis_into_ws` with its scratch allocated."""
+    coriolis_into_ws(par, q, qd, C, np.empty((N_DWS, 3, 3)))
+
+
+@njit(cache=True, nogil=True)
+def coriolis_into_ws(par: np.ndarray, q: np.ndarray, qd: np.ndarray, C: np.ndarray, ws: np.ndarray) -> None:
+    """:func:`coriolis_into` with the scratch ``ws`` (N_DWS, 3, 3) passed in (no allocation)."""
+    D = ws[_W_D:_W_D + 3]
+    Mp = ws[_W_MP]
+    Mm = ws[_W_MM]
+    qq = ws[_W_V, 1]
+    for a in range(3):
+        for b in range(3):
+            D[0, a, b] = 0.0
     for i in range(1, 3):
         for r in range(3):
             qq[r] = q[r]
         qq[i] = q[i] + _FD_STEP
-        mass_into(par, qq, Mp)
+        mass_into_ws(par, qq, Mp, ws)
         qq[i] = q[i] - _FD_STEP
-        mass_into(par, qq, Mm)
+        mass_into_ws(par, qq, Mm, ws)
         for a in range(3):
             for b in range(3):
                 D[i, a, b] = (Mp[a, b] - Mm[a, b]) / (2.0 * _FD_STEP)
@@ -720,6 +755,8 @@ class ArmPlant:
     at ``torque_limit_nm``; ``tau_muscle`` (3, N*m) the subject's muscle torques on the human
     joints; ``tau_dist`` (3, N*m) an external disturbance on the robot joints. Sensor noise is
     seeded by ``seed`` and restarts on :meth:`reset`. ``model`` / ``data`` are the MuJoCo objects.
+    :meth:`step_fast` is the same step returning the plant's output buffer instead of a
+    :class:`PlantOutput` of fresh arrays.
     """
 
     def __init__(self, params: PlantParams | None = None, seed: int = 0) -> None:
@@ -737,6 +774,7 @@ class ArmPlant:
         self._spar[S_K : S_K + 3] = p.cuff_stiffness_nm_per_rad
         self._spar[S_B : S_B + 3] = p.cuff_damping_nms
         self._spar[S_SIGMA] = p.sensor_noise_n
+        self._noisy = p.sensor_noise_n != 0.0
         self._spar[S_RES] = p.sensor_resolution_n
         self._spar[S_FT:] = pack_params(p.geometry, np.asarray(p.sensor_bias_n, dtype=float))
         self._range = p.joint_range_rad
@@ -780,7 +818,7 @@ class ArmPlant:
         return JointState(q=self._qpos[:3].copy(), qd=self._qvel[:3].copy())
 
     def _noise_row(self) -> int:
-        if self._spar[S_SIGMA] == 0.0:
+        if not self._noisy:
             return 0
         if self._noise_i == _NOISE_BLOCK:
             self._rng.standard_normal(out=self._noise)
@@ -789,9 +827,12 @@ class ArmPlant:
         self._noise_i = i + 1
         return i
 
+    def _diverged(self) -> None:
+        raise FloatingPointError(f"plant state is not finite at t = {self.t:.4f} s (simulation diverged)")
+
     def _emit(self) -> PlantOutput:
         if not _outputs_tick(self._spar, self._qpos, self._qvel, self._noise, self._noise_row(), self._ws, self._out):
-            raise FloatingPointError(f"plant state is not finite at t = {self.t:.4f} s (simulation diverged)")
+            self._diverged()
         b = self._out.copy()
         return PlantOutput(self._tick * self.dt, b[0], b[1], b[2], b[3], b[4], b[5], b[6])
 
@@ -801,6 +842,14 @@ class ArmPlant:
 
     def step(self, tau_motor: np.ndarray, tau_muscle: np.ndarray, tau_dist: np.ndarray | None = None) -> PlantOutput:
         """Advance one control tick with the inputs held (N*m, (3,) each); see the class doc."""
+        b = self.step_fast(tau_motor, tau_muscle, tau_dist).copy()
+        return PlantOutput(self._tick * self.dt, b[0], b[1], b[2], b[3], b[4], b[5], b[6])
+
+    def step_fast(self, tau_motor: np.ndarray, tau_muscle: np.ndarray, tau_dist: np.ndarray | None = None) -> np.ndarray:
+        """:meth:`step` without building a :class:`PlantOutput`: returns the plant's own (7, 3)
+        output buffer, rows ``O_Q, O_QD, O_QH, O_QDH, O_CUFF, O_F, O_TAU`` = the PlantOutput
+        fields q .. tau_motor_applied (time: :attr:`t`). The same array every call, overwritten
+        by the next step, step_fast, observe or reset: copy what you keep, never write to it."""
         tm = tau_motor if type(tau_motor) is np.ndarray else np.asarray(tau_motor, dtype=np.float64)
         tu = tau_muscle if type(tau_muscle) is np.ndarray else np.asarray(tau_muscle, dtype=np.float64)
         if tau_dist is None:
@@ -813,7 +862,10 @@ class ArmPlant:
             raise UserInputError("tau_motor, tau_muscle and tau_dist must be finite")
         mujoco.mj_step(self.model, self.data, self._nsub)
         self._tick += 1
-        return self._emit()
+        i = self._noise_row() if self._noisy else 0
+        if not _outputs_tick(self._spar, self._qpos, self._qvel, self._noise, i, self._ws, self._out):
+            self._diverged()
+        return self._out
 
     # -- sensor and models -------------------------------------------------------------------
 

@@ -441,8 +441,8 @@ def main(argv: list[str] | None = None) -> None:
           f"per session; copy - overhead - run_session (medians) = "
           f"{copy_med - overhead_s - real_med:+.2f} s ({(copy_med - overhead_s) / real_med * 100 - 100:+.1f}%)")
     print(f"  same work: instrumented copy vs run_session: {same_log(log_real, log_copy)}")
-    print(f"\n  where the time goes (instrumented session with the median wall time, tare included; glue absorbs "
-          f"the stamping):")
+    print("\n  where the time goes (instrumented session with the median wall time, tare included; glue absorbs "
+          "the stamping):")
     hdr = f"  {'piece':46s} {'total s':>8s} {'us/tick':>8s} {'share':>6s} {'RTF if it were 0':>16s}"
     print(hdr)
     print("  " + "-" * (len(hdr) - 2))

@@ -19,9 +19,7 @@ Dev/benchmark only: BioSPPy and NeuroKit2 are never imported by the runtime pack
 from __future__ import annotations
 
 import argparse
-import sys
 import time
-import types
 import warnings
 from pathlib import Path
 
@@ -30,12 +28,6 @@ import numpy as np
 from ewrehab.sensing.emg_filter import filter_emg
 from ewrehab.sensing.segments import extract_segments
 
-# BioSPPy 2.1 imports its ECG module (which needs `peakutils`) from the package __init__; the
-# EMG detectors do not use it. Stand in an empty module only when peakutils is not installed.
-try:
-    import peakutils  # noqa: F401
-except ImportError:
-    sys.modules["peakutils"] = types.ModuleType("peakutils")
 import neurokit2 as nk  # noqa: E402
 from biosppy.signals import emg as bemg  # noqa: E402
 

@@ -13,7 +13,6 @@ import sys
 from pathlib import Path
 from typing import Annotated, Optional
 
-import numpy as np
 import typer
 from pydantic import ValidationError
 from rich.console import Console
@@ -257,7 +256,8 @@ def tracking(
 ) -> None:
     """Tune PD, AF-PID and DE-SMC by one IPSO budget, then Table 2 on other scenarios (Figs 10-11)."""
     from .experiments.tracking import run_tracking, tune_controllers
-    from .report_control import tracking_section, write_page
+    from .report import write_page
+    from .report_control import tracking_section
 
     prog = _progress_printer(not as_json and err.is_terminal)
     tuning = tune_controllers(seed=seed, quick=quick, progress=prog)
@@ -287,7 +287,8 @@ def compliance(
     from .experiments.compliance import run_compliance
     from .experiments.tracking import tune_controllers
     from .fusion.chain import ChainConfig
-    from .report_control import compliance_section, write_page
+    from .report import write_page
+    from .report_control import compliance_section
 
     ChainConfig(gain=gain)  # reject a bad gain before the long tuning
     prog = _progress_printer(not as_json and err.is_terminal)
@@ -316,8 +317,8 @@ def reproduce(
     from .experiments.compliance import run_compliance
     from .experiments.fusion import FusionExperimentConfig, run_fusion_experiment
     from .experiments.tracking import run_tracking, tune_controllers
-    from .report import write_report
-    from .report_control import compliance_section, reproduce_summary, tracking_section, write_page
+    from .report import write_page, write_report
+    from .report_control import compliance_section, reproduce_summary, tracking_section
 
     prog = _progress_printer(not as_json and err.is_terminal)
     fusion_res = run_fusion_experiment(FusionExperimentConfig(seed=seed, cycles=14 if quick else 30))

@@ -7,7 +7,7 @@ import html
 import json
 from pathlib import Path
 
-from .report import figures_html, fmt, save_figure, write_page  # first: selects matplotlib's Agg backend
+from .report import figures_html, fmt, save_figure  # first: selects matplotlib's Agg backend
 
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402

@@ -33,7 +33,8 @@ from numba import njit
 from pydantic import Field, model_validator
 
 from ..errors import UserInputError
-from .controllers import NonNegVec3, ParamModel, PosVec3, Vec3
+from ..validated import ValidatedModel
+from .controllers import NonNegVec3, PosVec3, Vec3
 from .types import Reference
 
 # parameter columns (one row per joint)
@@ -54,7 +55,7 @@ def handle_deadband_nm(deadband_n: float = 2.0, lever_m: tuple[float, float, flo
     return tuple(float(deadband_n * x) for x in lever_m)
 
 
-class VariableDampingParams(ParamModel):
+class VariableDampingParams(ValidatedModel):
     """Damping schedule: extra damping ``b_extra`` (N*m*s/rad) reached at a filtered torque rate
     of ``rate_ref_nm_s`` (N*m/s); ``lowpass_ms`` the rate filter's time constant (0 = none),
     ``release_ms`` the time constant of the fall back to B_0 (0 = instant).
@@ -75,7 +76,7 @@ class VariableDampingParams(ParamModel):
         return self
 
 
-class AdmittanceParams(ParamModel):
+class AdmittanceParams(ValidatedModel):
     """Admittance model and limits, per joint (elbow, wrist, radioulnar). SI: kg*m^2, N*m*s/rad,
     N*m/rad, N*m, rad, rad/s, rad/s^2.
 

@@ -20,9 +20,10 @@ from typing import Annotated, Any, ClassVar
 
 import numpy as np
 from numba import njit
-from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BeforeValidator, Field, model_validator
 
 from ..errors import UserInputError
+from ..validated import ValidatedModel
 from .plant import N_DWS, ArmDynamics, _arg3, _finite3, coriolis_into_ws, gravity_into_ws, mass_into_ws
 from .types import JOINTS, DynamicsModel, JointState, Reference
 
@@ -53,22 +54,7 @@ PosVec3 = Annotated[tuple[_Pos, _Pos, _Pos], BeforeValidator(_as_vec3)]
 NonNegVec3 = Annotated[tuple[_NonNeg, _NonNeg, _NonNeg], BeforeValidator(_as_vec3)]
 
 
-class ParamModel(BaseModel):
-    """Frozen pydantic model (no NaN/inf, no unknown fields); invalid values raise a one-line
-    :class:`UserInputError`."""
-
-    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
-
-    def __init__(self, **data: Any) -> None:
-        try:
-            super().__init__(**data)
-        except ValidationError as exc:
-            err = exc.errors()[0]
-            loc = ".".join(str(p) for p in err["loc"]) + ": " if err["loc"] else ""
-            raise UserInputError(f"invalid {type(self).__name__}: {loc}{err['msg']} (got {err.get('input')!r})") from None
-
-
-class GainParams(ParamModel):
+class GainParams(ValidatedModel):
     """Parameters with tunable per-joint gain vectors.
 
     ``TUNABLE`` names the gain fields in vector order; ``BOUNDS[field] = (lo, hi)`` is the

@@ -23,9 +23,10 @@ from typing import Annotated, Any, Literal
 import mujoco
 import numpy as np
 from numba import njit
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import Field, field_validator, model_validator
 
 from ..errors import UserInputError
+from ..validated import ValidatedModel
 from ..sensing.force_torque import HandleGeometry, pack_params, pose_into
 from .types import JOINTS, JointState
 
@@ -65,22 +66,7 @@ PosVec3 = tuple[Pos, Pos, Pos]
 NonNegVec3 = tuple[NonNeg, NonNeg, NonNeg]
 
 
-class _Config(BaseModel):
-    """Frozen pydantic model whose invalid values raise :class:`UserInputError` (one line)."""
-
-    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
-
-    def __init__(self, **data: Any) -> None:
-        try:
-            super().__init__(**data)
-        except ValidationError as exc:
-            err = exc.errors()[0]
-            loc = ".".join(str(p) for p in err["loc"]) + ": " if err["loc"] else ""
-            msg = f"invalid {type(self).__name__}: {loc}{err['msg']} (got {err.get('input')!r})"
-            raise UserInputError(msg) from None
-
-
-class LinkParams(_Config):
+class LinkParams(ValidatedModel):
     """One rigid link: mass (kg), centre of mass in the link frame (m), principal moments of
     inertia about the centre of mass along the link axes (kg*m^2)."""
 
@@ -119,7 +105,7 @@ HUMAN_FOREARM = _link(1.12, (0.0, 0.0, 0.11), (0.0216, 0.0216, 0.0012))
 HUMAN_HAND = _link(0.42, (0.0, 0.0, 0.06), (0.001488, 0.001488, 0.0018))
 
 
-class PlantParams(_Config):
+class PlantParams(ValidatedModel):
     """Everything about the simulated robot, arm, cuff and sensor (SI; ``*_deg`` in degrees).
 
     Per-joint tuples are (elbow, wrist, radioulnar). ``torque_limit_nm`` saturates the joint

@@ -27,14 +27,14 @@ import numpy as np
 from numba import njit
 from pydantic import Field, model_validator
 
-from .controllers import ParamModel
+from ..validated import ValidatedModel
 from .types import Controller, JointState, Reference
 
 THETA_NAMES = ("i_elbow", "c_elbow_wrist", "c_ew", "i_wrist", "c_wrist_radioulnar", "i_radioulnar",
                "g_elbow", "g_wrist")
 
 
-class RigidArmParams(ParamModel):
+class RigidArmParams(ValidatedModel):
     """Parameters Θ of the rigid model (kg*m^2 for inertias, N*m for the gravity terms)."""
 
     i_elbow: float = Field(0.2, gt=0.0, le=10.0)

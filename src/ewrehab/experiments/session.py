@@ -11,6 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..control.loop import CompliantLoop
+from ..control.plant import O_CUFF, O_F, O_Q, O_QD, O_TAU
 from ..control.types import JointState, Reference
 
 # subject(qd) -> (emg (k,) V, muscle torque (3,) N*m, intended direction of the current pulse)
@@ -47,16 +48,18 @@ def run_session(loop: CompliantLoop, plant, n_ticks: int, q0: np.ndarray, n_emg:
     dt = plant.dt
     plant.reset(q0)
     loop.reset(q0)
-    out = plant.step(np.zeros(3), np.zeros(3))
+    # the plant's output buffer (rows O_Q .. O_TAU), overwritten by every step: read before stepping
+    out = plant.step_fast(np.zeros(3), np.zeros(3))
+    q, qd, f_sensor, cuff, applied = out[O_Q], out[O_QD], out[O_F], out[O_CUFF], out[O_TAU]
     if tare_ticks > 0:
         hold = Reference(np.asarray(q0, dtype=np.float64), np.zeros(3), np.zeros(3))
         rest = {"emg": np.zeros((tare_ticks, n_emg)), "f": np.zeros((tare_ticks, 3)), "q": np.zeros((tare_ticks, 3))}
         for i in range(tare_ticks):
-            emg, tau_mus = (subject(out.qd)[:2] if subject is not None else (np.zeros(n_emg), np.zeros(3)))
-            rest["emg"][i], rest["f"][i], rest["q"][i] = emg, out.f_sensor, out.q
-            out = plant.step(loop.controller.update(JointState(out.q, out.qd), hold, dt), tau_mus)
+            emg, tau_mus = (subject(qd)[:2] if subject is not None else (np.zeros(n_emg), np.zeros(3)))
+            rest["emg"][i], rest["f"][i], rest["q"][i] = emg, f_sensor, q
+            plant.step_fast(loop.controller.update(JointState(q.copy(), qd.copy()), hold, dt), tau_mus)
         loop.tare(rest["emg"] if subject is not None else None, rest["f"], rest["q"])
-        loop.reset(out.q)
+        loop.reset(q.copy())
     rows = {k: np.zeros((n_ticks, 3)) for k in ("q", "qd", "q_ref", "qd_ref", "tau_motor", "tau_h", "fused_n",
                                                   "measured_n", "tau_cuff", "tau_muscle")}
     intent = np.zeros(n_ticks, dtype=np.int64)
@@ -65,18 +68,18 @@ def run_session(loop: CompliantLoop, plant, n_ticks: int, q0: np.ndarray, n_emg:
     tau_mus = np.zeros(3)
     for i in range(n_ticks):
         if subject is not None:
-            emg, tau_mus, intent[i] = subject(out.qd)
+            emg, tau_mus, intent[i] = subject(qd)
             emg_log[i] = emg
         else:
             emg = zeros_emg
-        tau = loop.tick(emg, out.f_sensor, out.q, out.qd, dt)
+        rows["q"][i], rows["qd"][i] = q, qd
+        tau = loop.tick(emg, f_sensor, rows["q"][i], rows["qd"][i], dt)
         dist = None if disturbance is None else disturbance[i]
-        rows["q"][i], rows["qd"][i] = out.q, out.qd
         rows["q_ref"][i], rows["qd_ref"][i] = loop.ref.q, loop.ref.qd
         rows["tau_h"][i], rows["fused_n"][i], rows["measured_n"][i] = loop.tau_h, loop.fused, loop.measured
-        rows["tau_cuff"][i], rows["tau_muscle"][i] = out.tau_cuff, tau_mus
-        out = plant.step(tau, tau_mus, dist)
-        rows["tau_motor"][i] = out.tau_motor_applied
+        rows["tau_cuff"][i], rows["tau_muscle"][i] = cuff, tau_mus
+        plant.step_fast(tau, tau_mus, dist)
+        rows["tau_motor"][i] = applied
         if progress is not None and (i + 1) % 1000 == 0:
             progress(1000)
     return SessionLog(t=np.arange(n_ticks) * dt, intent_dir=intent, emg=emg_log, **rows)

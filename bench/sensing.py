@@ -220,7 +220,7 @@ def raw_tick_call(chain: IntentionChain, entry_point: bool = False):
     head = chain._args()
     m = chain.n_fused
     ev = np.zeros((m, 3))
-    out = np.empty(3 * chain.n_emg + 4 * m)
+    out = np.empty(chain.layout["lever"].stop)  # the whole output vector of chain_tick
     fm = np.zeros(m)
     fn = chain_mod.chain_tick
     if entry_point:
@@ -315,8 +315,8 @@ def main(argv: list[str] | None = None) -> None:
     # ---- 1+2: per-tick latency ----------------------------------------------------------------
     seg, noseg = new_chain(rec, cfg, model, True), new_chain(rec, cfg, model, False)
     rec_step, rec_b1, rec_b2 = Recorder(n_ticks, k), Recorder(n_ticks, k), Recorder(n_ticks, k)
-    b1 = NaiveChain(cfg, model, rec.geometry, noseg.kalman, rec.force_sensor[rest], rec.q[rest], k)
-    b2 = NaiveChain(cfg, model, rec.geometry, noseg.kalman, rec.force_sensor[rest], rec.q[rest], k, one_call=True)
+    b1 = NaiveChain(cfg, model, rec.geometry, noseg.kalmans[0], rec.force_sensor[rest], rec.q[rest], k)
+    b2 = NaiveChain(cfg, model, rec.geometry, noseg.kalmans[0], rec.force_sensor[rest], rec.q[rest], k, one_call=True)
     variants = [
         Variant("timer + empty call (floor)", lambda e, f, q: None),
         Variant("IntentionChain.step, with active segments", lambda e, f, q: seg.step(e, f_sensor=f, q=q),

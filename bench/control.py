@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import argparse
 import gc
-import math
 import os
 import platform
 import statistics
@@ -38,6 +37,7 @@ import numpy as np
 import scipy
 
 import ewrehab
+from common import best_of, cpu_name, load_note
 from ewrehab.control import admittance as adm_mod
 from ewrehab.control import controllers as ctl_mod
 from ewrehab.control import plant as plant_mod
@@ -87,37 +87,10 @@ def make_desmc_block():
     return desmc_block
 
 
-def best_of(fn, repeats: int) -> float:
-    """Best wall time (s) of ``repeats`` calls."""
-    best = math.inf
-    for _ in range(repeats):
-        gc.collect()
-        t0 = time.perf_counter()
-        fn()
-        best = min(best, time.perf_counter() - t0)
-    return best
-
 
 # --- environment ------------------------------------------------------------------------------
 
 
-def cpu_name() -> str:
-    try:
-        with open("/proc/cpuinfo") as fh:
-            for line in fh:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
-
-
-def load_note() -> str:
-    try:
-        la = os.getloadavg()
-    except OSError:
-        return "load average n/a"
-    return f"load average {la[0]:.2f} {la[1]:.2f} {la[2]:.2f}"
 
 
 # --- the session under test -------------------------------------------------------------------

@@ -28,6 +28,7 @@ import numba
 import scipy
 import scipy.signal
 
+from common import best_of, cpu_name, load_note
 from ewrehab.fusion import chain as chain_mod
 from ewrehab.fusion.chain import ChainConfig, FusedChannel, IntentionChain
 from ewrehab.sensing.emg_filter import design_emg_sos, filter_emg
@@ -42,16 +43,6 @@ FS_HZ = 1000.0
 
 # --- setup -----------------------------------------------------------------------------------
 
-
-def cpu_name() -> str:
-    try:
-        with open("/proc/cpuinfo") as fh:
-            for line in fh:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
 
 
 def fit_model(rec, cfg: ChainConfig) -> QuadraticForceModel:
@@ -202,16 +193,6 @@ def time_interleaved(variants: list[Variant], rec, warm: int, n: int, chunk: int
                     record(j, r)
 
 
-def best_of(fn, repeats: int) -> float:
-    """Best wall time (s) of ``repeats`` calls."""
-    best = math.inf
-    for _ in range(repeats):
-        gc.collect()
-        t0 = time.perf_counter()
-        fn()
-        best = min(best, time.perf_counter() - t0)
-    return best
-
 
 def raw_tick_call(chain: IntentionChain, entry_point: bool = False):
     """``call(emg, f_sensor, q)`` running the njit ``chain_tick`` on the chain's own state arrays
@@ -267,13 +248,6 @@ def same_work(a: Recorder, b: Recorder) -> str:
             f"|d f_meas| {d[:, 2 * k].max():.1e} N, |d fused| {d[:, 2 * k + 1].max():.1e} N, "
             f"intent equal on {np.mean(d[:, -1] == 0) * 100:.2f}% of ticks")
 
-
-def load_note() -> str:
-    try:
-        la = os.getloadavg()
-    except OSError:
-        return "load average n/a"
-    return f"load average {la[0]:.2f} {la[1]:.2f} {la[2]:.2f}"
 
 
 # --- main -----------------------------------------------------------------------------------

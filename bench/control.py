@@ -44,8 +44,8 @@ from ewrehab.control import plant as plant_mod
 from ewrehab.control.admittance import AdmittanceFilter
 from ewrehab.control.controllers import DESMC, PD
 from ewrehab.control.fuzzy_pid import AFPID
-from ewrehab.control.loop import CompliantLoop, deadband_torque
-from ewrehab.control.plant import ArmPlant, PlantParams
+from ewrehab.control.loop import CompliantLoop, deadband_torque, interaction_tick
+from ewrehab.control.plant import O_CUFF, O_F, O_Q, O_QD, O_TAU, ArmPlant, PlantParams
 from ewrehab.control.types import JointState, Reference
 from ewrehab.experiments import compliance as comp
 from ewrehab.experiments.session import SessionLog, run_session
@@ -134,7 +134,8 @@ def instrumented_session(loop: CompliantLoop, plant, n_ticks: int, q0: np.ndarra
     dt = plant.dt
     plant.reset(q0)
     loop.reset(q0)
-    out = plant.step(np.zeros(3), np.zeros(3))
+    out = plant.step_fast(np.zeros(3), np.zeros(3))
+    q, qd, f_sensor, cuff, applied = out[O_Q], out[O_QD], out[O_F], out[O_CUFF], out[O_TAU]
     t_setup = clock() - t_begin
     tare_stamps = []
     tare_fit = 0
@@ -146,18 +147,18 @@ def instrumented_session(loop: CompliantLoop, plant, n_ticks: int, q0: np.ndarra
         ctl = loop.controller
         for i in range(tare_ticks):
             t0 = clock()
-            emg, tau_mus = subject(out.qd)[:2]
+            emg, tau_mus = subject(qd)[:2]
             t1 = clock()
-            rest["emg"][i], rest["f"][i], rest["q"][i] = emg, out.f_sensor, out.q
+            rest["emg"][i], rest["f"][i], rest["q"][i] = emg, f_sensor, q
             t2 = clock()
-            tau = ctl.update(JointState(out.q, out.qd), hold, dt)
+            tau = ctl.update(JointState(q.copy(), qd.copy()), hold, dt)
             t3 = clock()
-            out = plant.step(tau, tau_mus)
+            plant.step_fast(tau, tau_mus)
             t4 = clock()
             ap((t0, t1, t2, t3, t4))
         t0 = clock()
         loop.tare(rest["emg"], rest["f"], rest["q"])
-        loop.reset(out.q)
+        loop.reset(q.copy())
         tare_fit = clock() - t0
     rows = {k: np.zeros((n_ticks, 3)) for k in ("q", "qd", "q_ref", "qd_ref", "tau_motor", "tau_h", "fused_n",
                                                   "measured_n", "tau_cuff", "tau_muscle")}
@@ -169,35 +170,27 @@ def instrumented_session(loop: CompliantLoop, plant, n_ticks: int, q0: np.ndarra
     ap = stamps.append
     for i in range(n_ticks):
         t0 = clock()
-        emg, tau_mus, intent[i] = subject(out.qd)
+        emg, tau_mus, intent[i] = subject(qd)
         emg_log[i] = emg
+        rows["q"][i], rows["qd"][i] = q, qd
         t1 = clock()
-        # --- CompliantLoop.tick(emg, out.f_sensor, out.q, out.qd, dt), written out ---
-        o = chain.step(emg, f_sensor=out.f_sensor, q=out.q)
+        # --- CompliantLoop.tick(emg, f_sensor, q, qd, dt), written out ---
+        o = chain.step(emg, f_sensor=f_sensor, q=rows["q"][i])
         t2 = clock()
-        fused = o[loop._fused][loop._chans]
-        lever = o[loop._lever][loop._chans]
-        loop.fused[:] = 0.0
-        loop.fused[loop._joints] = fused
-        loop.measured[:] = 0.0
-        loop.measured[loop._joints] = o[loop._meas][loop._chans]
-        loop.tau_h[:] = 0.0
-        loop.tau_h[loop._joints] = deadband_torque(fused, lever, loop.deadband_n)
+        interaction_tick(o, loop._gather, loop.deadband_n, loop._buf)
         t3 = clock()
         loop.ref = reference.update(loop.tau_h, dt)
         t4 = clock()
-        tau = controller.update(JointState(out.q, out.qd), loop.ref, dt)
+        tau = controller.update(JointState(rows["q"][i], rows["qd"][i]), loop.ref, dt)
         t5 = clock()
         # --- end of tick ---
-        dist = None
-        rows["q"][i], rows["qd"][i] = out.q, out.qd
         rows["q_ref"][i], rows["qd_ref"][i] = loop.ref.q, loop.ref.qd
         rows["tau_h"][i], rows["fused_n"][i], rows["measured_n"][i] = loop.tau_h, loop.fused, loop.measured
-        rows["tau_cuff"][i], rows["tau_muscle"][i] = out.tau_cuff, tau_mus
+        rows["tau_cuff"][i], rows["tau_muscle"][i] = cuff, tau_mus
         t6 = clock()
-        out = plant.step(tau, tau_mus, dist)
+        plant.step_fast(tau, tau_mus, None)
         t7 = clock()
-        rows["tau_motor"][i] = out.tau_motor_applied
+        rows["tau_motor"][i] = applied
         ap((t0, t1, t2, t3, t4, t5, t6, t7))
     log = SessionLog(t=np.arange(n_ticks) * dt, intent_dir=intent, emg=emg_log, **rows)
     total = clock() - t_begin
@@ -433,7 +426,7 @@ def main(argv: list[str] | None = None) -> None:
     print(f"  {'total':46s} {total_s:8.3f} {total_s / n_all * 1e6:8.2f} {100:5.1f}%")
     print(f"\n  per tick of the {seconds:g} s session (tare excluded), us: median / p99 / max")
     sub = [("subject", "subject"), ("sensing", "sensing   (IntentionChain.step)"),
-           ("tick glue", "tick glue (indexing, deadband_torque)"),
+           ("tick glue", "tick glue (interaction_tick: gather + deadband)"),
            ("admittance", "admittance (AdmittanceFilter.update)"),
            ("controller", "controller (DESMC.update incl. JointState)"), ("log rows + loop", "log rows + loop"),
            ("plant", "plant     (ArmPlant.step)")]
@@ -627,7 +620,7 @@ def main(argv: list[str] | None = None) -> None:
         notes.append(f"model kernel variants skipped: {exc!r}")
     # glue
     fz, lv = log.fused_n, np.array([geom.h_m, geom.m_m, geom.n_m])
-    v3.append(Variant("deadband_torque(fused, lever, 2.0) (numpy, per tick)", lambda i: deadband_torque(fz[i], lv, 2.0),
+    v3.append(Variant("deadband_torque(fused, lever, 2.0) (numba ufunc)", lambda i: deadband_torque(fz[i], lv, 2.0),
                       group="glue"))
     time_interleaved(v3, idx, warm)
     pa_end, pb_end = pa.data.qpos.copy(), pb.data.qpos.copy()

@@ -7,9 +7,9 @@
    closed loop and the MuJoCo ``ArmPlant``, with the 1 s tare lead-in. The headline times the
    real ``run_session`` end to end; the breakdown times a copy of its loop (the same calls, with
    ``CompliantLoop.tick`` written out) with ``time.perf_counter_ns`` between the pieces: plant
-   (``ArmPlant.step``), sensing (``IntentionChain.step``), control (``AdmittanceFilter.update`` +
+   (``ArmPlant.step_fast``), sensing (``IntentionChain.step``), control (``AdmittanceFilter.update`` +
    ``controller.update``), subject (``VirtualSubject.step`` via ``subject_stepper``) and glue
-   (everything else: indexing, ``deadband_torque``, ``JointState``, the per-tick log rows, the
+   (everything else: ``interaction_tick`` (gather + deadband), ``JointState``, the per-tick log rows, the
    loop). Both runs must log bit-identical sessions.
 2. Per-call cost of each controller's ``update`` (PD, AF-PID, DE-SMC on the nominal model), of
    the model calls they make and of ``AdmittanceFilter.update``, on the states, references and

@@ -140,7 +140,7 @@ class Tuning:
     model: object
 
 
-def tune_controllers(seed: int = 0, quick: bool = False, n_particles: int = 8, n_iter: int = 6,
+def tune_controllers(seed: int = 0, quick: bool = False, n_particles: int = 12, n_iter: int = 10,
                      effort_weight: float = 1e-4, plant_params: PlantParams | None = None,
                      progress: Callable[[str], None] | None = None) -> Tuning:
     """Tune PD, AF-PID and DE-SMC with the same IPSO budget and cost on the training scenario."""

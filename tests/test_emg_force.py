@@ -49,3 +49,14 @@ def test_unfitted_and_malformed(tmp_path):
         QuadraticForceModel.load(p)
     with pytest.raises(UserInputError):
         QuadraticForceModel.load(tmp_path / "missing.json")
+
+
+def test_extra_entries_round_trip_beside_the_model(tmp_path):
+    m = QuadraticForceModel()
+    m.coef_, m.r2_, m.residual_sd_n, m.n_samples_ = np.array([0.1, 2e3, 1e6]), 0.9, 0.2, 100
+    p = tmp_path / "m.json"
+    written = m.save(p, extra={"rms_window_ms": 50.0, "notch_hz": None})
+    assert written["rms_window_ms"] == 50.0 and written["coef"] == [0.1, 2e3, 1e6]
+    back = QuadraticForceModel.load(p)
+    assert back.extra_ == {"rms_window_ms": 50.0, "notch_hz": None}
+    np.testing.assert_array_equal(back.coef_, m.coef_)

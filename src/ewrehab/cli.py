@@ -137,19 +137,13 @@ def calibrate(
 ) -> None:
     """Fit the quadratic sEMG RMS -> force model (Eq 16) on a recording."""
     from .io.recordings import load_recording
-    from .sensing.emg_filter import filter_emg
     from .sensing.emg_force import QuadraticForceModel
-    from .sensing.envelope import sliding_rms
 
     rec = load_recording(rec_path, [emg], force, fs_hz=fs, emg_unit=emg_unit, force_unit=force_unit,
                          min_duration_s=2 * rms_window_ms * 1e-3)
     cc = _signal_chain_config(rec.fs_hz, rms_window_ms, notch_hz or None)
-    filt = filter_emg(rec.emg[:, 0], rec.fs_hz, low_hz=cc.band_low_hz, high_hz=cc.band_high_hz,
-                      order=cc.filter_order, notch_hz=cc.notch_hz)
-    rms = sliding_rms(filt, rec.fs_hz, cc.rms_window_ms)
-    model = QuadraticForceModel(muscle=rec.emg_names[0]).fit(rms, rec.force)
-    d = model.to_dict() | {"fs_hz": rec.fs_hz, "rms_window_ms": rms_window_ms, "notch_hz": cc.notch_hz}
-    model_out.write_text(json.dumps(d, indent=2) + "\n")
+    model = QuadraticForceModel(muscle=rec.emg_names[0]).fit(cc.emg_rms(rec.emg[:, 0]), rec.force)
+    d = model.save(model_out, extra={"fs_hz": rec.fs_hz, "rms_window_ms": rms_window_ms, "notch_hz": cc.notch_hz})
     if as_json:
         _print_json(d | {"out": str(model_out)})
     else:
@@ -187,7 +181,7 @@ def fuse(
     from .sensing.emg_force import QuadraticForceModel
 
     model = QuadraticForceModel.load(model_path)
-    meta = json.loads(model_path.read_text())
+    meta = model.extra_
     rms_window_ms = float(meta.get("rms_window_ms", 100.0))
     rec = load_recording(rec_path, [emg or model.muscle], force, fs_hz=fs, emg_unit=emg_unit, force_unit=force_unit,
                          min_duration_s=2 * rms_window_ms * 1e-3)

@@ -28,9 +28,7 @@ from ..control.loop import CompliantLoop, TrajectorySource
 from ..control.plant import ArmPlant, PlantParams
 from ..control.types import JOINTS
 from ..fusion.chain import JOINT_CHANNELS, ChainConfig, robot_chain
-from ..sensing.emg_filter import filter_emg
 from ..sensing.emg_force import QuadraticForceModel
-from ..sensing.envelope import sliding_rms
 from ..subject.protocol import ProtocolConfig
 from ..subject.virtual import VirtualSubject
 from .session import SessionLog, run_session
@@ -69,8 +67,7 @@ def calibrate_models(seed: int, joint: str, plant: ArmPlant, controller, cycles:
     loop = CompliantLoop(chain, TrajectorySource(hold, np.zeros_like(hold), np.zeros_like(hold)), controller,
                          joint_channels=JOINT_CHANNELS)
     log = run_session(loop, plant, n, Q0, subject=subject_stepper(subj), tare_ticks=TARE_TICKS)
-    filt = filter_emg(log.emg, fs, notch_hz=chain_config.notch_hz)
-    rms = sliding_rms(filt, fs, chain_config.rms_window_ms)
+    rms = chain_config.model_copy(update={"fs_hz": fs}).emg_rms(log.emg)
     models: dict[str, QuadraticForceModel] = {}
     if joint == "elbow":
         models["biceps"] = QuadraticForceModel("biceps", 1).fit(rms[:, 0], np.maximum(log.measured_n[:, 0], 0.0))

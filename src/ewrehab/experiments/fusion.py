@@ -21,9 +21,7 @@ from ..errors import UserInputError
 from ..validated import ValidatedModel
 from ..fusion.chain import ChainConfig, ChainOutput, FusedChannel, IntentionChain
 from ..fusion.intention import detect_intention
-from ..sensing.emg_filter import filter_emg
 from ..sensing.emg_force import QuadraticForceModel
-from ..sensing.envelope import sliding_rms
 from ..subject.protocol import ProtocolConfig
 from ..subject.virtual import SubjectRecording, VirtualSubject
 from .metrics import FusionIndicators, Segment, evaluate_fusion, segments_from_events
@@ -120,9 +118,7 @@ def run_fusion_experiment(config: FusionExperimentConfig = FusionExperimentConfi
     cal = rec.t < eval_start
 
     measured = rec.measured_elbow_force()
-    filt = filter_emg(rec.emg, fs, low_hz=cc.band_low_hz, high_hz=cc.band_high_hz, order=cc.filter_order,
-                      notch_hz=cc.notch_hz)
-    rms = sliding_rms(filt, fs, cc.rms_window_ms)
+    rms = cc.emg_rms(rec.emg)
     model = QuadraticForceModel("biceps", direction=1).fit(rms[cal, 0], measured[cal])
 
     def run_chain(chain_cfg: ChainConfig) -> tuple[ChainOutput, IntentionChain]:

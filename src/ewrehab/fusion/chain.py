@@ -25,7 +25,7 @@ from ..errors import UserInputError
 from ..validated import ValidatedModel
 from ..sensing.emg_filter import design_emg_sos, filter_emg, sos_tick
 from ..sensing.emg_force import QuadraticForceModel, quadratic_tick
-from ..sensing.envelope import ms_to_samples, sliding_rms_state, sliding_rms_tick
+from ..sensing.envelope import ms_to_samples, sliding_rms, sliding_rms_state, sliding_rms_tick
 from ..sensing.force_torque import (ForceTorqueConverter, HandleGeometry, force_torque_tick, pack_params,
                                     pose_into)
 from ..sensing.segments import (S_DONE, S_DONE_END, S_DONE_START, ActiveSegmentDetector, segment_state,
@@ -52,6 +52,16 @@ class ChainConfig(ValidatedModel):
     threshold_n: float = Field(2.0, gt=0.0, description="intention threshold, force units")
     hysteresis_n: float = Field(0.0, ge=0.0)
     min_duration_ms: float = Field(0.0, ge=0.0)
+
+    def filter_emg(self, emg: np.ndarray) -> np.ndarray:
+        """Batch form of the chain's sEMG filter (V in, V out), from rest."""
+        return filter_emg(np.asarray(emg, dtype=np.float64), self.fs_hz, low_hz=self.band_low_hz,
+                          high_hz=self.band_high_hz, order=self.filter_order, notch_hz=self.notch_hz)
+
+    def emg_rms(self, emg: np.ndarray) -> np.ndarray:
+        """Batch form of the chain's sEMG front end: the Eq 16 sliding RMS (V) of the filtered sEMG,
+        the input of the force models."""
+        return sliding_rms(self.filter_emg(emg), self.fs_hz, self.rms_window_ms)
 
 
 @dataclass
@@ -266,8 +276,7 @@ class IntentionChain:
             self.ft_par = pack_params(self.geometry, conv.bias_)
         if emg_rest is not None:
             c = self.config
-            filt = filter_emg(np.asarray(emg_rest, dtype=np.float64).reshape(-1, self.n_emg), c.fs_hz,
-                              low_hz=c.band_low_hz, high_hz=c.band_high_hz, order=c.filter_order, notch_hz=c.notch_hz)
+            filt = c.filter_emg(np.asarray(emg_rest, dtype=np.float64).reshape(-1, self.n_emg))
             skip = min(len(filt) // 4, int(0.2 * c.fs_hz))  # drop the filter's start-up transient
             self.segmenters = [
                 ActiveSegmentDetector(c.fs_hz, c.segment_window_ms, c.segment_step_ms,

@@ -17,6 +17,7 @@ from numba import njit
 from ..errors import UserInputError
 
 MIN_FIT_SAMPLES = 20
+_MODEL_KEYS = {"model", "equation", "muscle", "direction", "nonnegative", "coef", "r2", "residual_sd_n", "n_samples"}
 
 
 @njit(cache=True, nogil=True)
@@ -108,13 +109,17 @@ class QuadraticForceModel:
             m.r2_ = float(d.get("r2", np.nan))
             m.residual_sd_n = float(d.get("residual_sd_n", np.nan))
             m.n_samples_ = int(d.get("n_samples", 0))
+            m.extra_ = {k: v for k, v in d.items() if k not in _MODEL_KEYS}
         except (KeyError, TypeError, ValueError):
             raise UserInputError("malformed force model: expected 'coef' with three finite numbers") from None
         return m
 
-    def save(self, path: str | Path) -> None:
-        """Write the model as JSON."""
-        Path(path).write_text(json.dumps(self.to_dict(), indent=2) + "\n")
+    def save(self, path: str | Path, extra: dict | None = None) -> dict:
+        """Write the model as JSON, with ``extra`` entries (e.g. how the RMS was computed) beside
+        it; returns what was written. :meth:`load` gives the extras back as ``extra_``."""
+        d = self.to_dict() | (extra or {})
+        Path(path).write_text(json.dumps(d, indent=2) + "\n")
+        return d
 
     @classmethod
     def load(cls, path: str | Path) -> "QuadraticForceModel":

@@ -19,6 +19,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy import signal
 
 from ..control.controllers import DESMC, PD
 from ..control.fuzzy_pid import AFPID
@@ -51,13 +52,8 @@ def disturbance(n: int, fs_hz: float, seed: int, amplitude_nm: np.ndarray = DIST
     for j in range(3):
         for _ in range(3):
             out[:, j] += np.sin(2 * np.pi * rng.uniform(0.2, 3.0) * t + rng.uniform(0, 2 * np.pi)) / 3
-        noise = rng.standard_normal(n)
-        a = np.exp(-2 * np.pi * 5.0 / fs_hz)
-        lp = np.empty(n)
-        acc = 0.0
-        for i in range(n):
-            acc = a * acc + (1 - a) * noise[i]
-            lp[i] = acc
+        a = np.exp(-2 * np.pi * 5.0 / fs_hz)  # first-order low-pass at 5 Hz
+        lp = signal.lfilter([1 - a], [1, -a], rng.standard_normal(n))
         out[:, j] += lp / (np.std(lp) + 1e-12) * 0.3
     return out * amplitude_nm
 

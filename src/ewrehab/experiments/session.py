@@ -39,7 +39,7 @@ class SessionLog:
 
 def run_session(loop: CompliantLoop, plant, n_ticks: int, q0: np.ndarray, n_emg: int = 3,
                 subject: SubjectStep | None = None, disturbance: np.ndarray | None = None,
-                tare_ticks: int = 0, progress: Callable[[int], None] | None = None) -> SessionLog:
+                tare_ticks: int = 0) -> SessionLog:
     """Run ``n_ticks`` control periods from rest at ``q0`` (rad); ``disturbance`` (n, 3) N*m on the robot.
 
     With ``tare_ticks`` the robot first holds ``q0`` for that many ticks with the patient at
@@ -80,6 +80,4 @@ def run_session(loop: CompliantLoop, plant, n_ticks: int, q0: np.ndarray, n_emg:
         rows["tau_cuff"][i], rows["tau_muscle"][i] = cuff, tau_mus
         plant.step_fast(tau, tau_mus, dist)
         rows["tau_motor"][i] = applied
-        if progress is not None and (i + 1) % 1000 == 0:
-            progress(1000)
     return SessionLog(t=np.arange(n_ticks) * dt, intent_dir=intent, emg=emg_log, **rows)

@@ -40,12 +40,13 @@ import ewrehab
 from common import best_of, cpu_name, load_note
 from ewrehab.control import admittance as adm_mod
 from ewrehab.control import controllers as ctl_mod
-from ewrehab.control import plant as plant_mod
+from ewrehab.plant import dynamics as plant_mod
 from ewrehab.control.admittance import AdmittanceFilter
 from ewrehab.control.controllers import DESMC, PD
 from ewrehab.control.fuzzy_pid import AFPID
 from ewrehab.control.loop import CompliantLoop, deadband_torque, interaction_tick
-from ewrehab.control.plant import O_CUFF, O_F, O_Q, O_QD, O_TAU, ArmPlant, PlantParams
+from ewrehab.plant.dynamics import PlantParams
+from ewrehab.plant.mujoco_arm import O_CUFF, O_F, O_Q, O_QD, O_TAU, ArmPlant
 from ewrehab.control.types import JointState, Reference
 from ewrehab.experiments import compliance as comp
 from ewrehab.experiments.session import SessionLog, run_session

@@ -5,7 +5,8 @@ import pytest
 from ewrehab.control.admittance import AdmittanceFilter, AdmittanceParams
 from ewrehab.control.controllers import PD
 from ewrehab.control.loop import CompliantLoop, TrajectorySource, deadband_torque
-from ewrehab.control.plant import ArmPlant, PlantParams
+from ewrehab.plant.dynamics import PlantParams
+from ewrehab.plant.mujoco_arm import ArmPlant
 from ewrehab.experiments.compliance import motion_delays
 from ewrehab.experiments.session import SessionLog, run_session
 from ewrehab.experiments.trajectories import minimum_jerk_sequence, reference_signal

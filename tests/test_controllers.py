@@ -4,7 +4,7 @@ from scipy.interpolate import RegularGridInterpolator
 
 from ewrehab.control.controllers import DESMC, PD, DESMCParams, PDParams
 from ewrehab.control.fuzzy_pid import AFPID, CLASSIC_RULES, AFPIDParams, fuzzy_infer
-from ewrehab.control.plant import nominal_model
+from ewrehab.plant.dynamics import nominal_model
 from ewrehab.control.rigid import RigidArm, simulate, sine_reference
 from ewrehab.control.types import JointState, Reference
 from ewrehab.errors import UserInputError

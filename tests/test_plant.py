@@ -10,14 +10,11 @@ import mujoco
 import numpy as np
 import pytest
 
-from ewrehab.control.plant import (
+from ewrehab.plant.dynamics import (
     N_DWS,
     ArmDynamics,
-    ArmPlant,
     LinkParams,
-    PlantOutput,
     PlantParams,
-    build_mjmodel,
     coriolis_into,
     coriolis_into_ws,
     gravity_into,
@@ -27,6 +24,7 @@ from ewrehab.control.plant import (
     nominal_model,
     true_model,
 )
+from ewrehab.plant.mujoco_arm import ArmPlant, PlantOutput, build_mjmodel
 from ewrehab.control.types import JOINTS, JointState
 from ewrehab.errors import UserInputError
 from ewrehab.sensing.force_torque import (
@@ -56,7 +54,7 @@ def _random_poses(rng: np.random.Generator, n: int) -> np.ndarray:
 
 
 def test_model_loads_from_the_package_with_its_joints_and_actuators():
-    xml = resources.files("ewrehab.control") / "models" / "ewrehab_arm.xml"
+    xml = resources.files("ewrehab.plant") / "models" / "ewrehab_arm.xml"
     assert xml.is_file()
     m = mujoco.MjModel.from_xml_path(str(xml))
     names = [mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_JOINT, i) for i in range(m.njnt)]

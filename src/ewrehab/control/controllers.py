@@ -8,7 +8,7 @@ vectors (elbow, wrist, radioulnar), and exposes its tunable gains uniformly for 
 ``with_gains(v)`` a copy with new gains, ``from_vector(v, **fixed)`` builds one from scratch.
 The output torque is not saturated: saturation belongs to the plant.
 
-When the model is the plant's :class:`~ewrehab.control.plant.ArmDynamics` and the inputs are
+When the model is the plant's :class:`~ewrehab.plant.dynamics.ArmDynamics` and the inputs are
 float64 (3,) arrays, one njit kernel per update computes the model terms (``*_into_ws`` with the
 controller's preallocated scratch) and the control law; any other model goes through the
 :class:`~ewrehab.control.types.DynamicsModel` methods. Both paths give the same numbers.
@@ -24,7 +24,7 @@ from pydantic import BeforeValidator, Field, model_validator
 
 from ..errors import UserInputError
 from ..validated import ValidatedModel
-from .plant import N_DWS, ArmDynamics, _arg3, _finite3, coriolis_into_ws, gravity_into_ws, mass_into_ws
+from ..plant.dynamics import N_DWS, ArmDynamics, _arg3, _finite3, coriolis_into_ws, gravity_into_ws, mass_into_ws
 from .types import JOINTS, DynamicsModel, JointState, Reference
 
 _ND = np.ndarray

@@ -32,7 +32,7 @@ from numba import njit
 
 from ..errors import UserInputError
 from .controllers import _WS_G, N_CWS, GainParams, NonNegVec3, PosVec3, TunableController, _vec3s
-from .plant import ArmDynamics, _finite3, gravity_into_ws
+from ..plant.dynamics import ArmDynamics, _finite3, gravity_into_ws
 from .types import DynamicsModel, JointState, Reference
 
 LABELS = ("NB", "NM", "NS", "ZO", "PS", "PM", "PB")

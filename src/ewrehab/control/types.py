@@ -8,15 +8,9 @@ from typing import Protocol
 
 import numpy as np
 
-JOINTS = ("elbow", "wrist", "radioulnar")
+from ..joints import JOINTS, JointState
 
-
-@dataclass
-class JointState:
-    """Measured robot joint state: q (3,) rad, qd (3,) rad/s."""
-
-    q: np.ndarray
-    qd: np.ndarray
+__all__ = ["JOINTS", "JointState", "Reference", "DynamicsModel", "Controller"]
 
 
 @dataclass

@@ -25,7 +25,8 @@ import numpy as np
 
 from ..control.admittance import AdmittanceFilter, AdmittanceParams, VariableDampingParams
 from ..control.loop import CompliantLoop, TrajectorySource
-from ..control.plant import ArmPlant, PlantParams
+from ..plant.dynamics import PlantParams
+from ..plant.mujoco_arm import ArmPlant
 from ..control.types import JOINTS
 from ..fusion.chain import JOINT_CHANNELS, ChainConfig, robot_chain
 from ..sensing.emg_force import QuadraticForceModel

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..control.loop import CompliantLoop
-from ..control.plant import O_CUFF, O_F, O_Q, O_QD, O_TAU
+from ..plant.mujoco_arm import O_CUFF, O_F, O_Q, O_QD, O_TAU
 from ..control.types import JointState, Reference
 
 # subject(qd) -> (emg (k,) V, muscle torque (3,) N*m, intended direction of the current pulse)

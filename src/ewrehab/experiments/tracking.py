@@ -25,7 +25,8 @@ from ..control.controllers import DESMC, PD
 from ..control.fuzzy_pid import AFPID
 from ..control.ipso import IPSO, itae
 from ..control.loop import CompliantLoop, TrajectorySource
-from ..control.plant import ArmPlant, PlantParams
+from ..plant.dynamics import PlantParams
+from ..plant.mujoco_arm import ArmPlant
 from ..control.types import JOINTS
 from ..fusion.chain import ChainConfig, robot_chain
 from .session import SessionLog, run_session

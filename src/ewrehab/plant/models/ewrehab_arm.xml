@@ -1,6 +1,6 @@
 <!-- ewrehab elbow-wrist rehabilitation robot with the patient's forearm and hand in a compliant cuff.
 
-Structure only: ewrehab.control.plant.build_mjmodel overwrites every numeric value below
+Structure only: ewrehab.plant.mujoco_arm.build_mjmodel overwrites every numeric value below
 (masses, inertias, lengths, friction, limits, cuff, actuators, timestep) from PlantParams, so
 the values here are the PlantParams defaults for reading and viewing the file on its own.
 

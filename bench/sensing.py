@@ -61,7 +61,7 @@ def rest_mask(rec) -> np.ndarray:
 def new_chain(rec, cfg: ChainConfig, model: QuadraticForceModel, segments: bool = True) -> IntentionChain:
     """A fresh elbow chain (biceps model), tared on the lead-in rest; active segments fitted if asked."""
     rest = rest_mask(rec)
-    chain = IntentionChain(cfg, [FusedChannel("elbow", [(0, model)])], geometry=rec.geometry)
+    chain = IntentionChain(cfg, [FusedChannel("elbow", [(0, model)])], n_emg=rec.emg.shape[1], geometry=rec.geometry)
     return chain.fit_rest(rec.emg[rest] if segments else None, rec.force_sensor[rest], rec.q[rest])
 
 

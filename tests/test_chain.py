@@ -27,7 +27,7 @@ def test_chain_equals_stages_in_sequence(rec):
     fs = rec.fs_hz
     cfg = ChainConfig(gain=0.4)
     model = _model()
-    chain = IntentionChain(cfg, [FusedChannel("elbow", [(0, model)])], geometry=rec.geometry)
+    chain = IntentionChain(cfg, [FusedChannel("elbow", [(0, model)])], n_emg=3, geometry=rec.geometry)
     rest = rec.t < rec.cycles[0][0] - 0.05
     chain.fit_rest(rec.emg[rest], rec.force_sensor[rest], rec.q[rest])
     out = chain.process_block(rec.emg, f_sensor=rec.force_sensor, q=rec.q)
@@ -44,8 +44,11 @@ def test_chain_equals_stages_in_sequence(rec):
     st = kf.state[0].copy()
     fused, prev = np.empty(len(out.fused)), 0.0
     for i, (fe, fm) in enumerate(zip(out.f_emg[:, 0], out.f_measured[:, 0])):
-        # the biceps only pulls: a clearly negative (extension, < -1 N) measurement is taken as it is
-        fused[i] = kalman_tick(st, kf.q, kf.r if fm >= -1.0 else 0.0, fe - prev, fm)
+        # the biceps only pulls: a clearly negative (extension, < -1 N) measurement is passed, P held
+        if fm >= -1.0:
+            fused[i] = kalman_tick(st, kf.q, kf.r, fe - prev, fm)
+        else:
+            st[0] = fused[i] = fm
         prev = fe
     np.testing.assert_allclose(out.fused[:, 0], fused, rtol=1e-12, atol=1e-12)
     pos = out.f_measured[:, 0] > 2.0
@@ -61,8 +64,8 @@ def test_step_equals_random_blocks(rec):
     n = 3000
     cfg = ChainConfig(gain=0.5, min_duration_ms=10.0)
     chans = [FusedChannel("elbow", [(0, _model())]), FusedChannel("radioulnar", [(2, _model())], 2, 0.008, True)]
-    a = IntentionChain(cfg, chans, geometry=rec.geometry).fit_rest(rec.emg[:1500])
-    b = IntentionChain(cfg, chans, geometry=rec.geometry).fit_rest(rec.emg[:1500])
+    a = IntentionChain(cfg, chans, n_emg=3, geometry=rec.geometry).fit_rest(rec.emg[:1500])
+    b = IntentionChain(cfg, chans, n_emg=3, geometry=rec.geometry).fit_rest(rec.emg[:1500])
     ref = a.process_block(rec.emg[:n], f_sensor=rec.force_sensor[:n], q=rec.q[:n])
     rng = np.random.default_rng(0)
     i, fused = 0, []
@@ -91,7 +94,7 @@ def test_measured_force_mode_and_unit_gain():
 def test_channel_without_semg_passes_the_measurement_and_reports_levers(rec):
     cfg = ChainConfig(gain=0.4)
     chans = [FusedChannel("elbow", [(0, _model())]), FusedChannel("wrist", [], torque_row=1, lever_m=0.075)]
-    chain = IntentionChain(cfg, chans, geometry=rec.geometry)
+    chain = IntentionChain(cfg, chans, n_emg=3, geometry=rec.geometry)
     out = chain.process_block(rec.emg[:2000], f_sensor=rec.force_sensor[:2000], q=rec.q[:2000])
     np.testing.assert_array_equal(out.fused[:, 1], out.f_measured[:, 1])
     assert np.all(out.lever[:, 1] == 0.075)

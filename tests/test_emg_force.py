@@ -18,7 +18,7 @@ def test_recovers_known_coefficients_and_reports_fit_quality(tmp_path):
     m2 = QuadraticForceModel.load(p)
     np.testing.assert_array_equal(m2.coef_, m.coef_)
     np.testing.assert_allclose(m2.predict(rms[:10]), m.predict(rms[:10]))
-    assert quadratic_tick(m.coef_, float(rms[3]), 0.0) == pytest.approx(float(m.predict(rms[3])))
+    assert quadratic_tick(m.coef_, m.limits(), float(rms[3]))[0] == pytest.approx(float(m.predict(rms[3])))
 
 
 def test_predictions_clip_at_zero_for_a_pulling_muscle():

@@ -185,6 +185,10 @@ def fuse(
     rms_window_ms = float(meta.get("rms_window_ms", 100.0))
     rec = load_recording(rec_path, [emg or model.muscle], force, fs_hz=fs, emg_unit=emg_unit, force_unit=force_unit,
                          min_duration_s=2 * rms_window_ms * 1e-3)
+    model_fs = meta.get("fs_hz")
+    if model_fs is not None and abs(model_fs - rec.fs_hz) > 0.01 * rec.fs_hz:
+        raise UserInputError(f"the model was calibrated at {model_fs:g} Hz but the recording is at {rec.fs_hz:g} Hz: "
+                             "calibrate at the recording's rate")
     cc = _signal_chain_config(rec.fs_hz, rms_window_ms, meta.get("notch_hz", 50.0), gain=gain,
                               fusion_period_ms=fusion_period_ms, threshold_n=threshold, hysteresis_n=hysteresis,
                               min_duration_ms=min_duration_ms)
@@ -209,13 +213,16 @@ def fuse(
         "per_cycle": [{"fused_start_s": c.fused.start_s, "fused_end_s": c.fused.end_s,
                        "force_only_start_s": c.force_only.start_s, "force_only_end_s": c.force_only.end_s,
                        "start_lead_ms": 1e3 * c.start_lead_s, "end_lead_ms": 1e3 * c.end_lead_s} for c in ind.leads],
-        "notes": rec.notes, "out": str(fused_out), "events": str(events_path),
+        "chain_counts": res.counts, "notes": rec.notes, "out": str(fused_out), "events": str(events_path),
     }
     if as_json:
         _print_json(summary)
     else:
         out.print(f"{ind.cycles} cycles, lead {_f(summary['lead_time_ms'], 1)} ms (start {_f(summary['start_lead_ms'], 1)}, "
                   f"end {_f(summary['end_lead_ms'], 1)}), false onsets {ind.false_onsets}")
+        flagged = {k: v for k, v in res.counts.items() if any(v)}
+        if flagged:
+            out.print("bad samples: " + ", ".join(f"{k.replace('_', ' ')} {sum(v)}" for k, v in flagged.items()))
         out.print(f"fused force: {fused_out}; events: {events_path}")
 
 

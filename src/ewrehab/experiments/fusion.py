@@ -123,7 +123,8 @@ def run_fusion_experiment(config: FusionExperimentConfig = FusionExperimentConfi
 
     def run_chain(chain_cfg: ChainConfig) -> tuple[ChainOutput, IntentionChain]:
         """The robot's chain over the whole recording, block by block."""
-        chain = IntentionChain(chain_cfg, [FusedChannel("elbow", [(0, model)])], geometry=rec.geometry)
+        chain = IntentionChain(chain_cfg, [FusedChannel("elbow", [(0, model)])], n_emg=rec.emg.shape[1],
+                               geometry=rec.geometry)
         chain.fit_rest(rec.emg[rest], rec.force_sensor[rest], rec.q[rest])
         parts = []
         for i in range(0, len(rec.t), BLOCK_SAMPLES):

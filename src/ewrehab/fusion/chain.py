@@ -10,6 +10,21 @@ Fused channels (N at the handle): the elbow (torque row 0 divided by the elbow l
 the biceps model) and optionally the radioulnar joint (torque row 2 divided by n, i.e.
 ``-f_y`` of Eq 13, from supinator minus pronator teres). A recording with a 1-D force column
 feeds the measured force directly instead of the sensor vector.
+
+Bad samples. An sEMG sample that is not finite or beyond ``emg_limit_v`` (no surface sEMG
+comes near it; an electrode pop or a glitch does) is replaced by 0 V before the filter sees it,
+so the filter, RMS and segment states never hold it. The channel is flagged from that sample
+until the RMS window no longer contains the replacement, and while any muscle of a fused
+channel is flagged its fused force is the measured force. A force model is clamped to its
+calibrated range (:mod:`~ewrehab.sensing.emg_force`). A measured force that is not finite gives
+a fused force of 0 N (no intent) and leaves the filter as it was. All of these are flagged per
+sample (``emg_flag``, ``status``) and counted (:attr:`IntentionChain.counts`).
+
+Pass-through (a switch, not a measurement with R = 0): where the fused force is the measured
+force (a direction no muscle of the channel produces, or a flagged sEMG), the filter's state
+is set to the measurement and its covariance P is held, so the first fused sample afterwards
+has the design gain and no jump. Feeding R = 0 instead would collapse P to 0 and keep the gain
+far below its design value for about a fusion time constant after every pass-through.
 """
 
 from __future__ import annotations
@@ -21,10 +36,11 @@ import numpy as np
 from numba import njit
 from pydantic import Field
 
+from ..arrays import as_float, block, vector
 from ..errors import UserInputError
 from ..validated import ValidatedModel
 from ..sensing.emg_filter import design_emg_sos, filter_emg, sos_tick
-from ..sensing.emg_force import QuadraticForceModel, quadratic_tick
+from ..sensing.emg_force import LIMITS_SIZE, QuadraticForceModel, quadratic_tick
 from ..sensing.envelope import ms_to_samples, sliding_rms, sliding_rms_state, sliding_rms_tick
 from ..sensing.force_torque import (ForceTorqueConverter, HandleGeometry, force_torque_tick, pack_params,
                                     pose_into)
@@ -52,6 +68,7 @@ class ChainConfig(ValidatedModel):
     threshold_n: float = Field(2.0, gt=0.0, description="intention threshold, force units")
     hysteresis_n: float = Field(0.0, ge=0.0)
     min_duration_ms: float = Field(0.0, ge=0.0)
+    emg_limit_v: float = Field(0.05, gt=0.0, description="|sEMG| beyond this (V) is a bad sample (surface sEMG stays below ~10 mV)")
 
     def filter_emg(self, emg: np.ndarray) -> np.ndarray:
         """Batch form of the chain's sEMG filter (V in, V out), from rest."""
@@ -94,15 +111,25 @@ def _cover(ch: FusedChannel) -> int:
     return bits
 
 
+# bits of a fused channel's per-sample ``status``
+ST_PASS = 1  # measurement passed through: a direction none of the channel's muscles produces
+ST_FALLBACK = 2  # measurement passed through: an sEMG channel of its muscles is flagged
+ST_CLAMPED = 4  # a force model of the channel was beyond its calibrated range
+ST_BAD_FORCE = 8  # the measured force was not finite: fused force 0 N, filter held
+
+# columns of :attr:`IntentionChain.counts`' per-fused-channel counters
+C_CLAMPED, C_FALLBACK, C_PASS, C_BAD_FORCE = range(4)
+
+
 @njit(cache=True, nogil=True)
-def chain_tick(sos, zi, rms_buf, rms_st, seg_on, seg_par, seg_buf, seg_mast, seg_st,
-               coef, term_emg, term_ch, term_sign, term_floor, ft_par, ch_row, ch_lever, ch_cover,
-               kf_q, kf_r, kf_st, f_prev, int_par, int_st, ev,
+def chain_tick(sos, zi, rms_buf, rms_st, emg_lim, hold_n, emg_hold, seg_on, seg_par, seg_buf, seg_mast, seg_st,
+               coef, term_emg, term_ch, term_sign, term_lim, ft_par, ch_row, ch_lever, ch_cover,
+               kf_q, kf_r, kf_st, f_prev, int_par, int_st, cnt_emg, cnt_ch, ev,
                emg, f_sensor, q, f_meas_in, use_sensor, out):
     """One sample through the whole chain; all state arrays are updated in place.
 
     ``out`` = [emg_filtered (k), rms (k), active (k), f_emg (m), f_meas (m), fused (m), intent (m),
-    lever (m, m)];
+    emg_flag (k), status (m), lever (m)];
     ``ev`` (m, 3) receives each channel's intention event of this sample. Returns flags:
     bit 0 set if an intention event occurred, bit 1 if an active segment was completed.
     """
@@ -110,9 +137,20 @@ def chain_tick(sos, zi, rms_buf, rms_st, seg_on, seg_par, seg_buf, seg_mast, seg
     k = emg.shape[0]
     m = f_meas_in.shape[0]
     o_rms, o_act, o_fe = k, 2 * k, 3 * k
-    o_fm, o_fu, o_in, o_lv = o_fe + m, o_fe + 2 * m, o_fe + 3 * m, o_fe + 4 * m
+    o_fm, o_fu, o_in = o_fe + m, o_fe + 2 * m, o_fe + 3 * m
+    o_fl = o_fe + 4 * m
+    o_st = o_fl + k
+    o_lv = o_st + m
     for c in range(k):
-        y = sos_tick(sos, zi[c], emg[c])
+        x = emg[c]
+        if not abs(x) <= emg_lim:  # also NaN
+            x = 0.0
+            emg_hold[c] = hold_n
+            cnt_emg[c] += 1
+        elif emg_hold[c] > 0:
+            emg_hold[c] -= 1
+        out[o_fl + c] = 1.0 if emg_hold[c] > 0 else 0.0
+        y = sos_tick(sos, zi[c], x)
         out[c] = y
         out[o_rms + c] = sliding_rms_tick(rms_buf[c], rms_st[c], y)
         if seg_on:
@@ -124,11 +162,17 @@ def chain_tick(sos, zi, rms_buf, rms_st, seg_on, seg_par, seg_buf, seg_mast, seg
     tau = np.zeros(3)
     if use_sensor:
         force_torque_tick(ft_par, f_sensor, q, tau)
+    status = np.zeros(m, dtype=np.int64)
     for j in range(m):
         out[o_fe + j] = 0.0
     for t in range(term_emg.shape[0]):
         j = term_ch[t]
-        out[o_fe + j] += term_sign[t] * quadratic_tick(coef[t], out[o_rms + term_emg[t]], term_floor[t])
+        f, clamped = quadratic_tick(coef[t], term_lim[t], out[o_rms + term_emg[t]])
+        out[o_fe + j] += term_sign[t] * f
+        if clamped:
+            status[j] |= ST_CLAMPED
+        if emg_hold[term_emg[t]] > 0:
+            status[j] |= ST_FALLBACK
     for j in range(m):
         lever = ch_lever[j]
         if lever <= 0.0:
@@ -141,12 +185,31 @@ def chain_tick(sos, zi, rms_buf, rms_st, seg_on, seg_par, seg_buf, seg_mast, seg
         fm = tau[ch_row[j]] / lever if use_sensor else f_meas_in[j]
         out[o_fm + j] = fm
         fe = out[o_fe + j]
-        # the sEMG says nothing about a force its muscles cannot produce: trust the measurement (K = 1)
+        # the sEMG says nothing about a force its muscles cannot produce: pass the measurement
         # once it is clearly (half the intention threshold) in such a direction
         margin = 0.5 * int_par[j, 0]
-        covered = not ((fm < -margin and not (ch_cover[j] & 2)) or (fm > margin and not (ch_cover[j] & 1)))
-        fused = kalman_tick(kf_st[j], kf_q[j], kf_r[j] if covered else 0.0, fe - f_prev[j], fm)
+        if (fm < -margin and not (ch_cover[j] & 2)) or (fm > margin and not (ch_cover[j] & 1)):
+            status[j] |= ST_PASS
+        if not math.isfinite(fm):
+            status[j] |= ST_BAD_FORCE
+            fused = 0.0
+        elif status[j] & (ST_PASS | ST_FALLBACK):
+            kf_st[j, 0] = fm  # the switch: state to the measurement, P held (see module docstring)
+            kf_st[j, 2] = 1.0
+            fused = fm
+        else:
+            fused = kalman_tick(kf_st[j], kf_q[j], kf_r[j], fe - f_prev[j], fm)
         f_prev[j] = fe
+        st = status[j]
+        if st & ST_CLAMPED:
+            cnt_ch[j, C_CLAMPED] += 1
+        if st & ST_FALLBACK:
+            cnt_ch[j, C_FALLBACK] += 1
+        elif st & ST_PASS:
+            cnt_ch[j, C_PASS] += 1
+        if st & ST_BAD_FORCE:
+            cnt_ch[j, C_BAD_FORCE] += 1
+        out[o_st + j] = st
         out[o_fu + j] = fused
         out[o_in + j] = intention_tick(int_st[j], int_par[j], fused, ev[j])
         if ev[j, 0] != 0.0:
@@ -155,9 +218,9 @@ def chain_tick(sos, zi, rms_buf, rms_st, seg_on, seg_par, seg_buf, seg_mast, seg
 
 
 @njit(cache=True, nogil=True)
-def chain_block(sos, zi, rms_buf, rms_st, seg_on, seg_par, seg_buf, seg_mast, seg_st,
-                coef, term_emg, term_ch, term_sign, term_floor, ft_par, ch_row, ch_lever, ch_cover,
-                kf_q, kf_r, kf_st, f_prev, int_par, int_st,
+def chain_block(sos, zi, rms_buf, rms_st, emg_lim, hold_n, emg_hold, seg_on, seg_par, seg_buf, seg_mast, seg_st,
+                coef, term_emg, term_ch, term_sign, term_lim, ft_par, ch_row, ch_lever, ch_cover,
+                kf_q, kf_r, kf_st, f_prev, int_par, int_st, cnt_emg, cnt_ch,
                 emg, f_sensor, q, f_meas, use_sensor, out, events, segs, counts):
     """:func:`chain_tick` over n samples.
 
@@ -171,9 +234,9 @@ def chain_block(sos, zi, rms_buf, rms_st, seg_on, seg_par, seg_buf, seg_mast, se
     n_ev = 0
     n_seg = 0
     for i in range(emg.shape[0]):
-        flags = chain_tick(sos, zi, rms_buf, rms_st, seg_on, seg_par, seg_buf, seg_mast, seg_st,
-                           coef, term_emg, term_ch, term_sign, term_floor, ft_par, ch_row, ch_lever, ch_cover,
-                           kf_q, kf_r, kf_st, f_prev, int_par, int_st, ev,
+        flags = chain_tick(sos, zi, rms_buf, rms_st, emg_lim, hold_n, emg_hold, seg_on, seg_par, seg_buf, seg_mast,
+                           seg_st, coef, term_emg, term_ch, term_sign, term_lim, ft_par, ch_row, ch_lever, ch_cover,
+                           kf_q, kf_r, kf_st, f_prev, int_par, int_st, cnt_emg, cnt_ch, ev,
                            emg[i], f_sensor[i], q[i], f_meas[i], use_sensor, out[i])
         if flags & 1:
             for j in range(m):
@@ -190,10 +253,15 @@ def chain_block(sos, zi, rms_buf, rms_st, seg_on, seg_par, seg_buf, seg_mast, se
     counts[1] = n_seg
 
 
+_BLOCKS = ("emg_filtered", "rms", "active", "f_emg", "f_measured", "fused", "intent", "emg_flag", "status", "lever")
+
+
 @dataclass
 class ChainOutput:
-    """Per-sample outputs of a block: sEMG in V, forces in N, intent in {-1, 0, +1}, and the
-    lever (m) that turns each channel's handle force into its joint torque."""
+    """Per-sample outputs of a block: sEMG in V, forces in N, intent in {-1, 0, +1}, the lever (m)
+    that turns each channel's handle force into its joint torque, ``emg_flag`` (n, k) True while
+    an sEMG channel is flagged after a bad sample, ``status`` (n, m) the ``ST_*`` bits of each
+    fused channel, and ``counts`` (what :attr:`IntentionChain.counts` gained over the block)."""
 
     emg_filtered: np.ndarray
     rms: np.ndarray
@@ -202,17 +270,20 @@ class ChainOutput:
     f_measured: np.ndarray
     fused: np.ndarray
     intent: np.ndarray
+    emg_flag: np.ndarray
+    status: np.ndarray
     lever: np.ndarray
     events: list[list[IntentEvent]] = field(default_factory=list)
+    counts: dict[str, list[int]] = field(default_factory=dict)
 
     @classmethod
     def concat(cls, parts: list["ChainOutput"]) -> "ChainOutput":
         """Join consecutive blocks."""
-        names = ["emg_filtered", "rms", "active", "f_emg", "f_measured", "fused", "intent", "lever"]
-        arrays = {n: np.concatenate([getattr(p, n) for p in parts]) for n in names}
+        arrays = {n: np.concatenate([getattr(p, n) for p in parts]) for n in _BLOCKS}
         m = parts[0].fused.shape[1]
         events = [[e for p in parts for e in p.events[j]] for j in range(m)]
-        return cls(**arrays, events=events)
+        counts = {key: [sum(v) for v in zip(*(p.counts[key] for p in parts))] for key in parts[0].counts}
+        return cls(**arrays, events=events, counts=counts)
 
 
 class IntentionChain:
@@ -222,19 +293,28 @@ class IntentionChain:
     :meth:`step` each tick or :meth:`process_block` on blocks. Intention events collect in
     ``events`` (per fused channel) and completed active segments in ``segments`` (per sEMG
     channel, (start_s, end_s)); times count from the last :meth:`reset`. The tare and
-    thresholds survive :meth:`reset`.
+    thresholds survive :meth:`reset`. ``n_emg`` defaults to the highest sEMG index the channels
+    use, plus one (one sEMG column for a one-muscle chain). Bad samples are repaired, flagged
+    and counted (module docstring; :attr:`counts`).
     """
 
-    def __init__(self, config: ChainConfig, channels: list[FusedChannel], n_emg: int = 3,
+    def __init__(self, config: ChainConfig, channels: list[FusedChannel], n_emg: int | None = None,
                  geometry: HandleGeometry | None = None, segment_params: dict | None = None) -> None:
         if not channels:
             raise UserInputError("the chain needs at least one fused channel")
+        used = [e for ch in channels for e, _ in ch.terms]
+        if n_emg is None:
+            n_emg = max(used, default=0) + 1
+        if type(n_emg) is not int or n_emg < 1:
+            raise UserInputError(f"n_emg must be a positive integer, got {n_emg!r}")
         for ch in channels:
             for e, model in ch.terms:
                 if not 0 <= e < n_emg:
                     raise UserInputError(f"channel {ch.name}: sEMG index {e} out of range 0..{n_emg - 1}")
                 if not hasattr(model, "coef_"):
                     raise UserInputError(f"channel {ch.name}: force model for sEMG {e} is not fitted")
+                if model.direction not in (1, -1):
+                    raise UserInputError(f"channel {ch.name}: force model direction must be +1 or -1, got {model.direction!r}")
         self.config = config
         self.channels = channels
         self.n_emg = n_emg
@@ -248,7 +328,7 @@ class IntentionChain:
         self.term_emg = np.array([e for e, _, _ in terms], dtype=np.int64)
         self.term_ch = np.array([j for _, j, _ in terms], dtype=np.int64)
         self.term_sign = np.array([float(m.direction) for _, _, m in terms])
-        self.term_floor = np.array([m.floor_n for _, _, m in terms])
+        self.term_lim = np.array([m.limits() for _, _, m in terms], dtype=np.float64).reshape(-1, LIMITS_SIZE)
         self.ch_row = np.array([ch.torque_row for ch in channels], dtype=np.int64)
         self.ch_lever = np.array([ch.lever_m for ch in channels], dtype=np.float64)
         self.ch_cover = np.array([_cover(ch) for ch in channels], dtype=np.int64)
@@ -276,7 +356,7 @@ class IntentionChain:
             self.ft_par = pack_params(self.geometry, conv.bias_)
         if emg_rest is not None:
             c = self.config
-            filt = c.filter_emg(np.asarray(emg_rest, dtype=np.float64).reshape(-1, self.n_emg))
+            filt = c.filter_emg(block(emg_rest, self.n_emg, "rest sEMG"))
             skip = min(len(filt) // 4, int(0.2 * c.fs_hz))  # drop the filter's start-up transient
             self.segmenters = [
                 ActiveSegmentDetector(c.fs_hz, c.segment_window_ms, c.segment_step_ms,
@@ -289,17 +369,20 @@ class IntentionChain:
         return self
 
     def reset(self, f0: np.ndarray | float = 0.0) -> None:
-        """Back to rest: filters empty, fused force at ``f0`` (N), no intent, time 0."""
+        """Back to rest: filters empty, fused force at ``f0`` (N), no intent, no flags, counts 0, time 0."""
         k, m = self.n_emg, self.n_fused
         self.zi = np.zeros((k, self.sos.shape[0], 2))
         self.rms_buf, self.rms_st = sliding_rms_state(k, self.rms_n)
+        self.emg_hold = np.zeros(k, dtype=np.int64)
+        self.cnt_emg = np.zeros(k, dtype=np.int64)
+        self.cnt_ch = np.zeros((m, 4), dtype=np.int64)
         seg_n = ms_to_samples(self.config.segment_window_ms, self.config.fs_hz, "segment_window_ms")
         parts = [segment_state(seg_n) for _ in range(k)]
         self.seg_buf = np.vstack([p[0] for p in parts])
         self.seg_mast = np.vstack([p[1] for p in parts])
         self.seg_st = np.vstack([p[2] for p in parts])
         self.kf_st = np.zeros((m, 3))
-        self.kf_st[:, 0] = f0
+        self.kf_st[:, 0] = as_float(f0, "f0") if np.ndim(f0) == 0 else vector(f0, m, "f0")
         self.kf_st[:, 1] = [kf.steady_prior_variance - kf.q for kf in self.kalmans]
         self.f_prev = np.zeros(m)
         for d in self.detectors:
@@ -308,38 +391,53 @@ class IntentionChain:
         self.events: list[list[IntentEvent]] = [[] for _ in range(m)]
         self.segments: list[list[tuple[float, float]]] = [[] for _ in range(k)]
         # preallocated per-tick buffers for :meth:`step`
-        self._tick_out = np.zeros(3 * k + 5 * m)
+        self._tick_out = np.zeros(self.layout["lever"].stop)
         self._tick_ev = np.zeros((m, 3))
         self._tick_fm = np.zeros(m)
         self._tick_zero3 = np.zeros(3)
         self._tick_args = self._args()
 
+    @property
+    def counts(self) -> dict[str, list[int]]:
+        """Since :meth:`reset`: sEMG samples repaired (per sEMG channel), and per fused channel the
+        samples with a force model clamped to its range, with the measurement passed because an
+        sEMG was flagged (fallback) or because no muscle produces that direction (pass), and with
+        a non-finite measured force."""
+        ch = self.cnt_ch
+        return {"emg_repaired": self.cnt_emg.tolist(), "model_clamped": ch[:, C_CLAMPED].tolist(),
+                "fallback": ch[:, C_FALLBACK].tolist(), "pass_through": ch[:, C_PASS].tolist(),
+                "bad_force": ch[:, C_BAD_FORCE].tolist()}
+
     def _args(self):
-        return (self.sos, self.zi, self.rms_buf, self.rms_st, self.segmenters is not None, self.seg_par,
+        return (self.sos, self.zi, self.rms_buf, self.rms_st, self.config.emg_limit_v, self.rms_n, self.emg_hold,
+                self.segmenters is not None, self.seg_par,
                 self.seg_buf, self.seg_mast, self.seg_st, self.coef, self.term_emg, self.term_ch,
-                self.term_sign, self.term_floor, self.ft_par, self.ch_row, self.ch_lever, self.ch_cover,
+                self.term_sign, self.term_lim, self.ft_par, self.ch_row, self.ch_lever, self.ch_cover,
                 self.kf_q, self.kf_r, self.kf_st, self.f_prev,
-                self.int_par, self.int_st)
+                self.int_par, self.int_st, self.cnt_emg, self.cnt_ch)
 
     def process_block(self, emg: np.ndarray, f_measured: np.ndarray | None = None,
                       f_sensor: np.ndarray | None = None, q: np.ndarray | None = None) -> ChainOutput:
         """Run n samples: sEMG (n, k) V and either ``f_measured`` (n, m) N or ``f_sensor`` (n, 3) N
-        with joint angles ``q`` (n, 3) rad."""
-        emg2 = np.ascontiguousarray(np.asarray(emg, dtype=np.float64).reshape(-1, self.n_emg))
-        n, k, m = emg2.shape[0], self.n_emg, self.n_fused
+        with joint angles ``q`` (n, 3) or (3,) rad (zeros if None). For k = 1 or m = 1 a flat (n,)
+        array also does. Shapes are checked before the kernel runs."""
+        k, m = self.n_emg, self.n_fused
+        emg2 = block(emg, k, "emg")
+        n = emg2.shape[0]
         use_sensor = f_sensor is not None
         if use_sensor:
-            fs = np.ascontiguousarray(np.asarray(f_sensor, dtype=np.float64).reshape(n, 3))
-            qq = np.empty((n, 3))
-            qq[:] = np.zeros(3) if q is None else np.asarray(q, dtype=np.float64)
+            fs = block(f_sensor, 3, "f_sensor", n)
+            qq = np.zeros((n, 3)) if q is None else np.ascontiguousarray(
+                np.broadcast_to(vector(q, 3, "q"), (n, 3)) if np.shape(q) == (3,) else block(q, 3, "q", n))
             fm = np.zeros((n, m))
         elif f_measured is not None:
-            fm = np.ascontiguousarray(np.asarray(f_measured, dtype=np.float64).reshape(n, m))
+            fm = block(f_measured, m, "f_measured", n)
             fs = np.zeros((n, 3))
             qq = fs
         else:
             raise UserInputError("give either the measured force or the force-sensor reading")
-        out = np.empty((n, 3 * k + 5 * m))
+        before = self.counts
+        out = np.empty((n, self.layout["lever"].stop))
         rows = np.empty((n * m, 4))
         segs = np.empty((n * k if self.segmenters is not None else 0, 3))
         counts = np.zeros(2, dtype=np.int64)
@@ -352,10 +450,14 @@ class IntentionChain:
             self.events[j].extend(new[j])
         for c, a, b in segs[:counts[1]]:
             self.segments[int(c)].append((a / fs_hz, b / fs_hz))
-        o = 3 * k
-        return ChainOutput(out[:, :k], out[:, k:2 * k], out[:, 2 * k:o] > 0.5, out[:, o:o + m],
-                           out[:, o + m:o + 2 * m], out[:, o + 2 * m:o + 3 * m],
-                           out[:, o + 3 * m:o + 4 * m].astype(np.int64), out[:, o + 4 * m:], new)
+        lay = self.layout
+        cols = {name: out[:, lay[name]] for name in _BLOCKS}
+        cols["active"] = cols["active"] > 0.5
+        cols["emg_flag"] = cols["emg_flag"] > 0.5
+        cols["intent"] = cols["intent"].astype(np.int64)
+        cols["status"] = cols["status"].astype(np.int64)
+        gained = {key: [a - b for a, b in zip(v, before[key])] for key, v in self.counts.items()}
+        return ChainOutput(**cols, events=new, counts=gained)
 
     def step(self, emg: np.ndarray, f_measured: np.ndarray | None = None,
              f_sensor: np.ndarray | None = None, q: np.ndarray | None = None) -> np.ndarray:
@@ -363,21 +465,21 @@ class IntentionChain:
 
         Returns the chain's output vector, laid out as :attr:`layout` describes; it is a buffer
         reused by the next call, so copy what you keep. Events and segments are collected as
-        in :meth:`process_block`.
+        in :meth:`process_block`. Shapes are checked before the kernel runs.
         """
         use_sensor = f_sensor is not None
         if use_sensor:
-            fs = np.asarray(f_sensor, dtype=np.float64)
-            qq = self._tick_zero3 if q is None else np.asarray(q, dtype=np.float64)
+            fs = vector(f_sensor, 3, "f_sensor")
+            qq = self._tick_zero3 if q is None else vector(q, 3, "q")
             fm = self._tick_fm
         elif f_measured is not None:
             fs = qq = self._tick_zero3
-            fm = np.asarray(f_measured, dtype=np.float64).reshape(self.n_fused)
+            fm = vector(f_measured, self.n_fused, "f_measured")
         else:
             raise UserInputError("give either the measured force or the force-sensor reading")
         ev = self._tick_ev
-        flags = chain_tick(*self._tick_args, ev, np.asarray(emg, dtype=np.float64).reshape(self.n_emg),
-                           fs.reshape(3), qq.reshape(3), fm, use_sensor, self._tick_out)
+        flags = chain_tick(*self._tick_args, ev, vector(emg, self.n_emg, "emg"), fs, qq, fm, use_sensor,
+                           self._tick_out)
         if flags:
             fs_hz = self.config.fs_hz
             if flags & 1:
@@ -393,13 +495,16 @@ class IntentionChain:
 
     @property
     def layout(self) -> dict[str, slice]:
-        """Slices of :meth:`step`'s output vector: sEMG in V, forces in N, intent in {-1, 0, 1}, lever in m."""
+        """Slices of :meth:`step`'s output vector: sEMG in V, forces in N, intent in {-1, 0, 1},
+        emg_flag in {0, 1}, status the ``ST_*`` bits, lever in m (last, so ``layout["lever"].stop``
+        is the vector's length)."""
         k, m = self.n_emg, self.n_fused
-        o = 3 * k
-        return {"emg_filtered": slice(0, k), "rms": slice(k, 2 * k), "active": slice(2 * k, o),
-                "f_emg": slice(o, o + m), "f_measured": slice(o + m, o + 2 * m),
-                "fused": slice(o + 2 * m, o + 3 * m), "intent": slice(o + 3 * m, o + 4 * m),
-                "lever": slice(o + 4 * m, o + 5 * m)}
+        widths = dict(zip(_BLOCKS, (k, k, k, m, m, m, m, k, m, m)))
+        out, o = {}, 0
+        for name in _BLOCKS:
+            out[name] = slice(o, o + widths[name])
+            o += widths[name]
+        return out
 
 
 JOINT_CHANNELS = {0: 0, 1: 1, 2: 2}  # joint index -> fused channel of :func:`robot_chain`

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
+from ..arrays import as_float, vector
 from ..errors import UserInputError
 
 # state layout: [active_dir, cand_dir, cand_count, cand_cross_idx, prev_value, sample_idx]
@@ -140,13 +141,16 @@ class IntentionDetector:
         """One sample; returns the confirmed intent (-1, 0, +1). Events go to ``events``."""
         intent = np.empty(1, dtype=np.int64)
         rows = np.empty((1, 3))
-        n = intention_block(self.state, self.params, np.array([float(v)]), intent, rows)
+        n = intention_block(self.state, self.params, vector(v, 1, "force sample"), intent, rows)
         self._collect(rows[:n])
         return int(intent[0])
 
     def process_block(self, x: np.ndarray) -> np.ndarray:
         """A (n,) block; returns the intent per sample and appends events."""
-        xx = np.ascontiguousarray(np.asarray(x, dtype=np.float64).ravel())
+        xx = as_float(x, "force")
+        if xx.ndim > 2 or (xx.ndim == 2 and xx.shape[1] != 1):
+            raise UserInputError(f"the intention detector takes one force channel, shape (n,), got {xx.shape}")
+        xx = np.ascontiguousarray(xx.reshape(-1))
         intent = np.empty(xx.size, dtype=np.int64)
         rows = np.empty((xx.size, 3))
         n = intention_block(self.state, self.params, xx, intent, rows)

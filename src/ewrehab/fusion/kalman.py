@@ -27,6 +27,7 @@ import numpy as np
 from numba import njit
 from scipy import linalg
 
+from ..arrays import as_float, block, vector
 from ..errors import UserInputError
 
 
@@ -93,6 +94,10 @@ class KalmanFusion:
 
     def __init__(self, fs_hz: float, gain: float = 0.4, period_ms: float = 50.0,
                  n_channels: int = 1, r_n2: float = 1.0, p0: float | None = None) -> None:
+        if type(n_channels) is not int or n_channels < 1:
+            raise UserInputError(f"n_channels must be a positive integer, got {n_channels!r}")
+        if not fs_hz > 0:
+            raise UserInputError(f"sampling rate must be positive, got {fs_hz} Hz")
         self.fs_hz = fs_hz
         self.gain = gain
         self.period_ms = period_ms
@@ -124,16 +129,16 @@ class KalmanFusion:
 
     def step(self, f_emg: np.ndarray, y: np.ndarray) -> np.ndarray:
         """Fuse one sample per channel: sEMG estimate and measurement, N."""
-        out = np.empty((1, self.n_channels))
-        kalman_block(self.state, self.q, self.r, self.f_emg_prev,
-                     np.asarray(f_emg, dtype=np.float64).reshape(1, -1),
-                     np.asarray(y, dtype=np.float64).reshape(1, -1), out)
+        c = self.n_channels
+        out = np.empty((1, c))
+        kalman_block(self.state, self.q, self.r, self.f_emg_prev, vector(f_emg, c, "f_emg").reshape(1, c),
+                     vector(y, c, "y").reshape(1, c), out)
         return out[0]
 
     def process_block(self, f_emg: np.ndarray, y: np.ndarray) -> np.ndarray:
         """Fuse blocks of shape (n, channels), N; state carries over."""
-        fe = np.ascontiguousarray(np.asarray(f_emg, dtype=np.float64).reshape(len(f_emg), self.n_channels))
-        yy = np.ascontiguousarray(np.asarray(y, dtype=np.float64).reshape(len(y), self.n_channels))
+        yy = block(y, self.n_channels, "y")
+        fe = block(f_emg, self.n_channels, "f_emg", yy.shape[0])
         out = np.empty_like(yy)
         kalman_block(self.state, self.q, self.r, self.f_emg_prev, fe, yy, out)
         return out
@@ -142,9 +147,11 @@ class KalmanFusion:
 def fuse_forces(f_emg: np.ndarray, y: np.ndarray, fs_hz: float, gain: float = 0.4,
                 period_ms: float = 50.0) -> np.ndarray:
     """Batch form: fuse whole (n,) or (n, channels) series from a rest start at the first value."""
-    yy = np.asarray(y, dtype=np.float64)
-    fe = np.asarray(f_emg, dtype=np.float64).reshape(len(yy), -1)
-    y2 = yy.reshape(len(yy), -1)
+    yy = as_float(y, "y")
+    if yy.ndim not in (1, 2) or len(yy) == 0:
+        raise UserInputError(f"y must have shape (n,) or (n, channels) with n >= 1, got {yy.shape}")
+    y2 = block(yy, 1 if yy.ndim == 1 else yy.shape[1], "y")
+    fe = block(f_emg, y2.shape[1], "f_emg", y2.shape[0])
     kf = KalmanFusion(fs_hz, gain, period_ms, n_channels=y2.shape[1])
     kf.reset(x0=y2[0], f_emg0=fe[0])
     return kf.process_block(fe, y2).reshape(yy.shape)

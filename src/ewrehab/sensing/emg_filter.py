@@ -12,6 +12,7 @@ import numpy as np
 from numba import njit
 from scipy import signal
 
+from ..arrays import as_float, block, vector
 from ..errors import UserInputError
 
 
@@ -100,14 +101,15 @@ class EmgFilter:
 
     def step(self, x: np.ndarray) -> np.ndarray:
         """Filter one sample per channel, shape (channels,), volts."""
+        x1 = vector(x, self.n_channels, "sEMG sample")
         out = np.empty(self.n_channels)
         for c in range(self.n_channels):
-            out[c] = sos_tick(self.sos, self.zi[c], float(x[c]))
+            out[c] = sos_tick(self.sos, self.zi[c], x1[c])
         return out
 
     def process_block(self, x: np.ndarray) -> np.ndarray:
         """Filter a block of shape (n, channels), volts; state carries over to the next call."""
-        x2 = np.ascontiguousarray(np.asarray(x, dtype=np.float64).reshape(len(x), self.n_channels))
+        x2 = block(x, self.n_channels, "sEMG block")
         out = np.empty_like(x2)
         sos_block(self.sos, self.zi, x2, out)
         return out
@@ -115,7 +117,9 @@ class EmgFilter:
 
 def filter_emg(x: np.ndarray, fs_hz: float, **kwargs) -> np.ndarray:
     """Batch form: filter a whole (n,) or (n, channels) recording from rest, volts."""
-    arr = np.asarray(x, dtype=np.float64)
+    arr = as_float(x, "sEMG")
+    if arr.ndim not in (1, 2):
+        raise UserInputError(f"sEMG must have shape (n,) or (n, channels), got {arr.shape}")
     two_d = arr.reshape(len(arr), -1)
     f = EmgFilter(fs_hz, n_channels=two_d.shape[1], **kwargs)
     out = f.process_block(two_d)

@@ -24,6 +24,7 @@ from typing import NamedTuple
 import numpy as np
 from numba import njit
 
+from ..arrays import as_float, block, vector
 from ..errors import UserInputError
 
 # Layout of a moving-average state row (float64, one row per channel).
@@ -147,11 +148,11 @@ def sliding_rms_block(buf: np.ndarray, state: np.ndarray, x: np.ndarray, out: np
             out[i, c] = sliding_rms_tick(buf[c], state[c], x[i, c])
 
 
-def _as_block(x: np.ndarray, n_channels: int) -> np.ndarray:
-    arr = np.asarray(x, dtype=np.float64)
-    if arr.size % n_channels or (arr.ndim == 2 and arr.shape[1] != n_channels):
-        raise UserInputError(f"expected {n_channels} channel(s), got an array of shape {arr.shape}")
-    return np.ascontiguousarray(arr.reshape(-1, n_channels))
+def _batch(x: np.ndarray) -> np.ndarray:
+    arr = as_float(x, "x")
+    if arr.ndim not in (1, 2):
+        raise UserInputError(f"x must have shape (n,) or (n, channels), got {arr.shape}")
+    return arr
 
 
 class MovingAverageBlock(NamedTuple):
@@ -187,7 +188,7 @@ class MovingAverage:
 
     def step(self, x: np.ndarray) -> np.ndarray:
         """One sample per channel (channels,) -> sliding mean (channels,); sets ``frame_ready``."""
-        x1 = _as_block(x, self.n_channels)[0]
+        x1 = vector(x, self.n_channels, "x")
         out = np.empty(self.n_channels)
         for c in range(self.n_channels):
             out[c] = moving_average_tick(self.step_n, self.buf[c], self.state[c], float(x1[c]))
@@ -197,7 +198,7 @@ class MovingAverage:
 
     def process_block(self, x: np.ndarray) -> MovingAverageBlock:
         """Block (n, channels) -> per-sample means and the frames completed in it; state carries over."""
-        x2 = _as_block(x, self.n_channels)
+        x2 = block(x, self.n_channels, "x")
         out = np.empty_like(x2)
         frame = np.zeros(len(x2), dtype=np.bool_)
         moving_average_block(self.step_n, self.buf, self.state, x2, out, frame)
@@ -225,7 +226,7 @@ class SlidingRms:
 
     def step(self, x: np.ndarray) -> np.ndarray:
         """One sample per channel (channels,) -> RMS (channels,)."""
-        x1 = _as_block(x, self.n_channels)[0]
+        x1 = vector(x, self.n_channels, "x")
         out = np.empty(self.n_channels)
         for c in range(self.n_channels):
             out[c] = sliding_rms_tick(self.buf[c], self.state[c], float(x1[c]))
@@ -233,7 +234,7 @@ class SlidingRms:
 
     def process_block(self, x: np.ndarray) -> np.ndarray:
         """Block (n, channels) -> RMS (n, channels); state carries over to the next call."""
-        x2 = _as_block(x, self.n_channels)
+        x2 = block(x, self.n_channels, "x")
         out = np.empty_like(x2)
         sliding_rms_block(self.buf, self.state, x2, out)
         return out
@@ -246,7 +247,7 @@ def moving_average(
 
     ``values`` has the shape of ``x``; ``frame_values`` is (m,) for 1-D input, else (m, channels).
     """
-    arr = np.asarray(x, dtype=np.float64)
+    arr = _batch(x)
     two_d = arr.reshape(len(arr), -1)
     res = MovingAverage(fs_hz, two_d.shape[1], window_ms, step_ms).process_block(two_d)
     if arr.ndim == 1:
@@ -256,15 +257,15 @@ def moving_average(
 
 def sliding_rms(x: np.ndarray, fs_hz: float, window_ms: float = 100.0) -> np.ndarray:
     """Batch form of :class:`SlidingRms` on a whole (n,) or (n, channels) recording."""
-    arr = np.asarray(x, dtype=np.float64)
+    arr = _batch(x)
     two_d = arr.reshape(len(arr), -1)
     return SlidingRms(fs_hz, two_d.shape[1], window_ms).process_block(two_d).reshape(arr.shape)
 
 
 def rms(x: np.ndarray) -> np.ndarray | float:
     """Eq 16 RMS of a whole segment along axis 0: ``sqrt(sum x^2 / (N - 1))``, N >= 2."""
-    arr = np.asarray(x, dtype=np.float64)
-    if arr.shape[0] < 2:
-        raise UserInputError(f"RMS (Eq 16) needs at least 2 samples, got {arr.shape[0]}")
+    arr = as_float(x, "x")
+    if arr.ndim == 0 or arr.shape[0] < 2:
+        raise UserInputError(f"RMS (Eq 16) needs at least 2 samples, got shape {arr.shape}")
     out = np.sqrt(np.sum(arr * arr, axis=0) / (arr.shape[0] - 1))
     return float(out) if out.ndim == 0 else out

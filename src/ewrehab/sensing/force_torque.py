@@ -28,6 +28,7 @@ import numpy as np
 from numba import njit
 from pydantic import Field, field_validator
 
+from ..arrays import as_float
 from ..errors import UserInputError
 from ..validated import ValidatedModel
 
@@ -117,7 +118,7 @@ def _as_geometry(geom: HandleGeometry | Mapping[str, Any] | None) -> HandleGeome
 
 
 def _vec(x: Any, name: str) -> np.ndarray:
-    arr = np.asarray(x, dtype=np.float64)
+    arr = as_float(x, name)
     if arr.shape != (3,):
         raise UserInputError(f"{name} must have shape (3,), got {arr.shape}")
     return np.ascontiguousarray(arr)
@@ -125,7 +126,7 @@ def _vec(x: Any, name: str) -> np.ndarray:
 
 def _rows(x: Any, n: int | None, name: str) -> np.ndarray:
     """(n, 3) float64 rows; a (3,) vector is repeated when ``n`` is given."""
-    arr = np.asarray(x, dtype=np.float64)
+    arr = as_float(x, name)
     if arr.shape == (3,) and n is not None:
         arr = np.broadcast_to(arr, (n, 3))
     if arr.ndim != 2 or arr.shape[1] != 3 or (n is not None and arr.shape[0] != n):
@@ -304,7 +305,7 @@ class ForceTorqueConverter:
     def tare(self, f_rest_samples: np.ndarray, q_rest: np.ndarray) -> ForceTorqueConverter:
         """Zero at rest from an unloaded handle: f_rest_samples (n, 3) or (3,) N at q_rest
         (n, 3) or (3,) rad; bias_ = mean(f - handle weight in the sensor frame). Returns self."""
-        F = np.asarray(f_rest_samples, dtype=np.float64)
+        F = as_float(f_rest_samples, "f_rest_samples")
         F = _rows(F.reshape(1, 3) if F.shape == (3,) else F, None, "f_rest_samples")
         if F.shape[0] == 0:
             raise UserInputError("tare needs at least one rest sample")

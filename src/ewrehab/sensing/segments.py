@@ -18,6 +18,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from ..arrays import as_float, vector
 from ..errors import UserInputError
 from .envelope import (
     MA_FRAME,
@@ -181,7 +182,7 @@ def segment_block(
 
 
 def _as_channel(x: np.ndarray) -> np.ndarray:
-    arr = np.asarray(x, dtype=np.float64)
+    arr = as_float(x, "sEMG")
     if arr.ndim > 2 or (arr.ndim == 2 and arr.shape[1] != 1):
         raise UserInputError(f"active-segment extraction takes one channel, got an array of shape {arr.shape}")
     return np.ascontiguousarray(arr.reshape(-1))
@@ -283,7 +284,7 @@ class ActiveSegmentDetector:
     def step(self, x: float) -> bool:
         """One filtered sample -> delayed active flag; a completed segment is appended to ``segments``."""
         self._check_fitted()
-        a = segment_tick(self.params_, self.ma_buf, self.ma_state, self.state, float(np.asarray(x).reshape(-1)[0]))
+        a = segment_tick(self.params_, self.ma_buf, self.ma_state, self.state, float(vector(x, 1, "sEMG sample")[0]))
         if self.state[S_DONE] > 0.5:
             st = self.state
             self.segments.append((float(st[S_DONE_START] / self.fs_hz), float(st[S_DONE_END] / self.fs_hz)))

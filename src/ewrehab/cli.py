@@ -1,4 +1,4 @@
-"""Command line: ``ewrehab fusion | calibrate | fuse``.
+"""Command line: ``ewrehab fusion | calibrate | fuse | tracking | compliance | reproduce | sweep``.
 
 User errors (bad files, columns, units, parameters) print one line to stderr and exit with
 code 2; nothing already written is removed.
@@ -346,3 +346,6 @@ def reproduce(
 def main() -> None:
     """Console entry point."""
     app()
+
+
+from . import cli_sweep  # noqa: E402,F401  (registers `ewrehab sweep`)

@@ -103,47 +103,57 @@ def _evaluation(segs: list[Segment], t0: float) -> list[Segment]:
     return [s for s in segs if s.start_s >= t0]
 
 
+def calibration_split(rec: SubjectRecording, calibration_cycles: int) -> tuple[np.ndarray, np.ndarray, float]:
+    """Masks of the lead-in rest and of the calibration samples, and the evaluation start (s)."""
+    if len(rec.cycles) <= calibration_cycles:
+        raise UserInputError("the run has no cycles left after calibration")
+    eval_start = rec.cycles[calibration_cycles][0] - 0.3
+    return rec.t < rec.cycles[0][0] - 0.05, rec.t < eval_start, eval_start
+
+
+def fit_elbow_model(rec: SubjectRecording, cc: ChainConfig, cal: np.ndarray) -> QuadraticForceModel:
+    """The biceps envelope -> measured elbow force model, fitted on the calibration samples."""
+    return QuadraticForceModel("biceps", direction=1).fit(cc.emg_rms(rec.emg)[cal, 0], rec.measured_elbow_force()[cal])
+
+
+def run_elbow_chain(rec: SubjectRecording, model: QuadraticForceModel, cc: ChainConfig, rest: np.ndarray,
+                    progress: Callable[[int], None] | None = None) -> tuple[ChainOutput, IntentionChain]:
+    """The robot's elbow chain over the whole recording, block by block, tared on ``rest``."""
+    chain = IntentionChain(cc, [FusedChannel("elbow", [(0, model)])], n_emg=rec.emg.shape[1], geometry=rec.geometry)
+    chain.fit_rest(rec.emg[rest], rec.force_sensor[rest], rec.q[rest])
+    parts = []
+    for i in range(0, len(rec.t), BLOCK_SAMPLES):
+        sl = slice(i, i + BLOCK_SAMPLES)
+        parts.append(chain.process_block(rec.emg[sl], f_sensor=rec.force_sensor[sl], q=rec.q[sl]))
+        if progress is not None:
+            progress(len(rec.t[sl]))
+    return ChainOutput.concat(parts), chain
+
+
+def force_only_segments(f_meas: np.ndarray, fs_hz: float, cc: ChainConfig, t_end: float) -> list[Segment]:
+    """Segments of the force-only detector (the chain's intention rule on the measured force)."""
+    return segments_from_events(detect_intention(f_meas, fs_hz, threshold=cc.threshold_n, hysteresis=cc.hysteresis_n,
+                                                 min_duration_ms=cc.min_duration_ms)[1], t_end)
+
+
 def run_fusion_experiment(config: FusionExperimentConfig = FusionExperimentConfig(),
                           progress: Callable[[int], None] | None = None) -> FusionResult:
     """Simulate, calibrate and evaluate; ``progress(n)`` is called with samples processed."""
     cc = config.chain
     subject = VirtualSubject(seed=config.seed, protocol=config.protocol)
     rec = subject.simulate(n_cycles=config.cycles, fs_hz=cc.fs_hz)
-    if len(rec.cycles) <= config.calibration_cycles:
-        raise UserInputError("the run has no cycles left after calibration")
     fs = rec.fs_hz
-    first_onset = rec.cycles[0][0]
-    eval_start = rec.cycles[config.calibration_cycles][0] - 0.3
-    rest = rec.t < first_onset - 0.05
-    cal = rec.t < eval_start
-
-    measured = rec.measured_elbow_force()
-    rms = cc.emg_rms(rec.emg)
-    model = QuadraticForceModel("biceps", direction=1).fit(rms[cal, 0], measured[cal])
-
-    def run_chain(chain_cfg: ChainConfig) -> tuple[ChainOutput, IntentionChain]:
-        """The robot's chain over the whole recording, block by block."""
-        chain = IntentionChain(chain_cfg, [FusedChannel("elbow", [(0, model)])], n_emg=rec.emg.shape[1],
-                               geometry=rec.geometry)
-        chain.fit_rest(rec.emg[rest], rec.force_sensor[rest], rec.q[rest])
-        parts = []
-        for i in range(0, len(rec.t), BLOCK_SAMPLES):
-            sl = slice(i, i + BLOCK_SAMPLES)
-            parts.append(chain.process_block(rec.emg[sl], f_sensor=rec.force_sensor[sl], q=rec.q[sl]))
-            if progress is not None:
-                progress(len(rec.t[sl]))
-        return ChainOutput.concat(parts), chain
-
+    rest, cal, eval_start = calibration_split(rec, config.calibration_cycles)
+    model = fit_elbow_model(rec, cc, cal)
     t_end = float(rec.t[-1])
-    base, base_chain = run_chain(cc.model_copy(update={"gain": 1.0}))
+    base, base_chain = run_elbow_chain(rec, model, cc.model_copy(update={"gain": 1.0}), rest, progress)
     f_meas = base.f_measured[:, 0]
-    force_only_all = segments_from_events(detect_intention(f_meas, fs, threshold=cc.threshold_n,
-                                                           hysteresis=cc.hysteresis_n,
-                                                           min_duration_ms=cc.min_duration_ms)[1], t_end)
+    force_only_all = force_only_segments(f_meas, fs, cc, t_end)
     force_only = _evaluation(force_only_all, eval_start)
 
     def gain_run(gain: float, period_ms: float) -> GainRun:
-        out, chain = run_chain(cc.model_copy(update={"gain": gain, "fusion_period_ms": period_ms}))
+        out, chain = run_elbow_chain(rec, model, cc.model_copy(update={"gain": gain, "fusion_period_ms": period_ms}),
+                                     rest, progress)
         segs = _evaluation(segments_from_events(out.events[0], t_end), eval_start)
         return GainRun(gain, period_ms, out, segs, evaluate_fusion(rec.t, f_meas, segs, force_only))
 

@@ -44,17 +44,18 @@ def segments_from_events(events: list[IntentEvent], t_end_s: float) -> list[Segm
     return segs
 
 
-def _overlap(a: Segment, b: Segment) -> float:
+def overlap(a: Segment, b: Segment) -> float:
+    """Length (s) of the overlap of two segments, negative if they are apart."""
     return min(a.end_s, b.end_s) - max(a.start_s, b.start_s)
 
 
 def match_segments(fused: list[Segment], reference: list[Segment]) -> list[tuple[int, int]]:
     """One-to-one pairs (i_fused, i_reference) of same-direction overlapping segments, greedy by overlap."""
     cands = [
-        (_overlap(f, r), i, j)
+        (overlap(f, r), i, j)
         for i, f in enumerate(fused)
         for j, r in enumerate(reference)
-        if f.direction == r.direction and _overlap(f, r) > 0
+        if f.direction == r.direction and overlap(f, r) > 0
     ]
     used_f: set[int] = set()
     used_r: set[int] = set()

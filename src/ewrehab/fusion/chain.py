@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Literal
 
 import numpy as np
 from numba import njit
@@ -41,13 +42,21 @@ from ..errors import UserInputError
 from ..validated import ValidatedModel
 from ..sensing.emg_filter import design_emg_sos, filter_emg, sos_tick
 from ..sensing.emg_force import LIMITS_SIZE, QuadraticForceModel, quadratic_tick
-from ..sensing.envelope import ms_to_samples, sliding_rms, sliding_rms_state, sliding_rms_tick
+from ..sensing.envelope import envelope_code, envelope_tick, ms_to_samples, sliding_rms, sliding_rms_state
 from ..sensing.force_torque import (ForceTorqueConverter, HandleGeometry, force_torque_tick, pack_params,
                                     pose_into)
 from ..sensing.segments import (S_DONE, S_DONE_END, S_DONE_START, ActiveSegmentDetector, segment_state,
                                 segment_tick)
 from .intention import IntentEvent, IntentionDetector, intention_tick
 from .kalman import KalmanFusion, kalman_tick
+
+
+# Named settings of the lead-time design (envelope, RMS window, fusion period, gain).
+# "paper": the settings this project first read from the paper (Eq 16 RMS over 100 ms, K = 0.4
+# per 50 ms; the paper itself gives K = 0.4 but neither an RMS window nor a fusion period).
+PRESETS: dict[str, dict] = {
+    "paper": {"envelope": "rms", "rms_window_ms": 100.0, "fusion_period_ms": 50.0, "gain": 0.4},
+}
 
 
 class ChainConfig(ValidatedModel):
@@ -58,7 +67,8 @@ class ChainConfig(ValidatedModel):
     band_high_hz: float = Field(450.0, gt=0.0)
     filter_order: int = Field(4, ge=1, le=8)
     notch_hz: float | None = Field(50.0, description="mains notch, 50 or 60 Hz; None for none")
-    rms_window_ms: float = Field(100.0, gt=0.0, description="Eq 16 RMS window")
+    rms_window_ms: float = Field(100.0, gt=0.0, description="Eq 16 RMS window (the force model's envelope)")
+    envelope: Literal["rms", "tkeo"] = Field("rms", description="the force model's envelope: Eq 16 RMS, or RMS-like of the TKEO")
     segment_window_ms: float = Field(100.0, gt=0.0, description="Eq 15 W_Time")
     segment_step_ms: float = Field(50.0, gt=0.0, description="Eq 15 W_Trans")
     segment_off_peak_fraction: float = Field(
@@ -70,6 +80,13 @@ class ChainConfig(ValidatedModel):
     min_duration_ms: float = Field(0.0, ge=0.0)
     emg_limit_v: float = Field(0.05, gt=0.0, description="|sEMG| beyond this (V) is a bad sample (surface sEMG stays below ~10 mV)")
 
+    @classmethod
+    def preset(cls, name: str, **overrides) -> "ChainConfig":
+        """A configuration from a named preset (:data:`PRESETS`), other fields as given or default."""
+        if name not in PRESETS:
+            raise UserInputError(f"unknown preset {name!r}: choose one of {', '.join(PRESETS)}")
+        return cls(**(PRESETS[name] | overrides))
+
     def filter_emg(self, emg: np.ndarray) -> np.ndarray:
         """Batch form of the chain's sEMG filter (V in, V out), from rest."""
         return filter_emg(np.asarray(emg, dtype=np.float64), self.fs_hz, low_hz=self.band_low_hz,
@@ -78,7 +95,7 @@ class ChainConfig(ValidatedModel):
     def emg_rms(self, emg: np.ndarray) -> np.ndarray:
         """Batch form of the chain's sEMG front end: the Eq 16 sliding RMS (V) of the filtered sEMG,
         the input of the force models."""
-        return sliding_rms(self.filter_emg(emg), self.fs_hz, self.rms_window_ms)
+        return sliding_rms(self.filter_emg(emg), self.fs_hz, self.rms_window_ms, self.envelope)
 
 
 @dataclass
@@ -122,7 +139,7 @@ C_CLAMPED, C_FALLBACK, C_PASS, C_BAD_FORCE = range(4)
 
 
 @njit(cache=True, nogil=True)
-def chain_tick(sos, zi, rms_buf, rms_st, emg_lim, hold_n, emg_hold, seg_on, seg_par, seg_buf, seg_mast, seg_st,
+def chain_tick(sos, zi, env_kind, rms_buf, rms_st, emg_lim, hold_n, emg_hold, seg_on, seg_par, seg_buf, seg_mast, seg_st,
                coef, term_emg, term_ch, term_sign, term_lim, ft_par, ch_row, ch_lever, ch_cover,
                kf_q, kf_r, kf_st, f_prev, int_par, int_st, cnt_emg, cnt_ch, ev,
                emg, f_sensor, q, f_meas_in, use_sensor, out):
@@ -152,7 +169,7 @@ def chain_tick(sos, zi, rms_buf, rms_st, emg_lim, hold_n, emg_hold, seg_on, seg_
         out[o_fl + c] = 1.0 if emg_hold[c] > 0 else 0.0
         y = sos_tick(sos, zi[c], x)
         out[c] = y
-        out[o_rms + c] = sliding_rms_tick(rms_buf[c], rms_st[c], y)
+        out[o_rms + c] = envelope_tick(env_kind, rms_buf[c], rms_st[c], y)
         if seg_on:
             out[o_act + c] = segment_tick(seg_par[c], seg_buf[c], seg_mast[c], seg_st[c], y)
             if seg_st[c, S_DONE] > 0.5:
@@ -218,7 +235,7 @@ def chain_tick(sos, zi, rms_buf, rms_st, emg_lim, hold_n, emg_hold, seg_on, seg_
 
 
 @njit(cache=True, nogil=True)
-def chain_block(sos, zi, rms_buf, rms_st, emg_lim, hold_n, emg_hold, seg_on, seg_par, seg_buf, seg_mast, seg_st,
+def chain_block(sos, zi, env_kind, rms_buf, rms_st, emg_lim, hold_n, emg_hold, seg_on, seg_par, seg_buf, seg_mast, seg_st,
                 coef, term_emg, term_ch, term_sign, term_lim, ft_par, ch_row, ch_lever, ch_cover,
                 kf_q, kf_r, kf_st, f_prev, int_par, int_st, cnt_emg, cnt_ch,
                 emg, f_sensor, q, f_meas, use_sensor, out, events, segs, counts):
@@ -234,7 +251,7 @@ def chain_block(sos, zi, rms_buf, rms_st, emg_lim, hold_n, emg_hold, seg_on, seg
     n_ev = 0
     n_seg = 0
     for i in range(emg.shape[0]):
-        flags = chain_tick(sos, zi, rms_buf, rms_st, emg_lim, hold_n, emg_hold, seg_on, seg_par, seg_buf, seg_mast,
+        flags = chain_tick(sos, zi, env_kind, rms_buf, rms_st, emg_lim, hold_n, emg_hold, seg_on, seg_par, seg_buf, seg_mast,
                            seg_st, coef, term_emg, term_ch, term_sign, term_lim, ft_par, ch_row, ch_lever, ch_cover,
                            kf_q, kf_r, kf_st, f_prev, int_par, int_st, cnt_emg, cnt_ch, ev,
                            emg[i], f_sensor[i], q[i], f_meas[i], use_sensor, out[i])
@@ -323,6 +340,7 @@ class IntentionChain:
         c = config
         self.sos = design_emg_sos(c.fs_hz, c.band_low_hz, c.band_high_hz, c.filter_order, c.notch_hz)
         self.rms_n = ms_to_samples(c.rms_window_ms, c.fs_hz, "rms_window_ms")
+        self.env_kind = envelope_code(c.envelope)
         terms = [(e, j, model) for j, ch in enumerate(channels) for e, model in ch.terms]
         self.coef = np.array([m.coef_ for _, _, m in terms], dtype=np.float64).reshape(-1, 3)
         self.term_emg = np.array([e for e, _, _ in terms], dtype=np.int64)
@@ -409,7 +427,7 @@ class IntentionChain:
                 "bad_force": ch[:, C_BAD_FORCE].tolist()}
 
     def _args(self):
-        return (self.sos, self.zi, self.rms_buf, self.rms_st, self.config.emg_limit_v, self.rms_n, self.emg_hold,
+        return (self.sos, self.zi, self.env_kind, self.rms_buf, self.rms_st, self.config.emg_limit_v, self.rms_n, self.emg_hold,
                 self.segmenters is not None, self.seg_par,
                 self.seg_buf, self.seg_mast, self.seg_st, self.coef, self.term_emg, self.term_ch,
                 self.term_sign, self.term_lim, self.ft_par, self.ch_row, self.ch_lever, self.ch_cover,

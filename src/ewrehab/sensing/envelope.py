@@ -10,6 +10,11 @@ Reading of the printed equations (see docs/segments.md for the full note):
   ``s(m) = (1/W_Time) * sum_{j = m*W_Trans}^{m*W_Trans + W_Time - 1} |x(j)|``.
 * Eq 16 uses ``sqrt(sum x^2 / (N - 1))``; kept as printed.
 
+Beyond the paper, an onset-oriented envelope for the force model (``kind="tkeo"``): the
+causal Teager-Kaiser energy ``psi(n-1) = x(n-1)^2 - x(n-2) x(n)`` (one sample late; V^2),
+which weighs the fast, high-frequency rise of a motor-unit burst, in place of ``x^2`` in the
+same sliding window: ``sqrt(sum |psi| / (N - 1))``, in V.
+
 Window and step are given in milliseconds and converted to whole samples at ``fs_hz`` (nearest
 sample, at least one), so any sampling rate works. The streaming classes and batch functions
 run the same numba per-sample kernels (:func:`moving_average_tick`, :func:`sliding_rms_tick`),
@@ -40,6 +45,11 @@ RMS_SUM = 0  # running sum of squares in the ring buffer
 RMS_POS = 1
 RMS_FILLED = 2
 RMS_STATE_SIZE = 3
+RMS_X1 = 3  # previous input sample (TKEO only)
+RMS_X2 = 4  # the one before it
+ENVELOPE_STATE_SIZE = 5
+
+ENVELOPES = ("rms", "tkeo")  # kinds of :func:`envelope_tick`, by code 0, 1
 
 
 def ms_to_samples(ms: float, fs_hz: float, name: str) -> int:
@@ -63,8 +73,16 @@ def moving_average_state(n_channels: int, window_n: int) -> tuple[np.ndarray, np
 
 
 def sliding_rms_state(n_channels: int, window_n: int) -> tuple[np.ndarray, np.ndarray]:
-    """Rest state for :func:`sliding_rms_tick`: ring buffers (channels, window_n), state (channels, 3)."""
-    return np.zeros((n_channels, window_n)), np.zeros((n_channels, RMS_STATE_SIZE))
+    """Rest state for :func:`sliding_rms_tick` and :func:`envelope_tick`: ring buffers
+    (channels, window_n), state (channels, 5)."""
+    return np.zeros((n_channels, window_n)), np.zeros((n_channels, ENVELOPE_STATE_SIZE))
+
+
+def envelope_code(kind: str) -> int:
+    """Code of an envelope kind for :func:`envelope_tick`."""
+    if kind not in ENVELOPES:
+        raise UserInputError(f"envelope must be one of {', '.join(ENVELOPES)}, got {kind!r}")
+    return ENVELOPES.index(kind)
 
 
 @njit(cache=True, nogil=True)
@@ -141,11 +159,26 @@ def sliding_rms_tick(buf: np.ndarray, state: np.ndarray, x: float) -> float:
 
 
 @njit(cache=True, nogil=True)
-def sliding_rms_block(buf: np.ndarray, state: np.ndarray, x: np.ndarray, out: np.ndarray) -> None:
-    """Run :func:`sliding_rms_tick` over x (n, channels)."""
+def envelope_tick(kind: int, buf: np.ndarray, state: np.ndarray, x: float) -> float:
+    """The force model's envelope of one sample: Eq 16 RMS (``kind`` 0) or the square root of the
+    sliding mean of the causal Teager-Kaiser energy ``|x(n-1)^2 - x(n-2) x(n)|`` (``kind`` 1), V."""
+    if kind == 0:
+        return sliding_rms_tick(buf, state, x)
+    x1 = state[RMS_X1]
+    psi = x1 * x1 - state[RMS_X2] * x
+    state[RMS_X2] = x1
+    state[RMS_X1] = x
+    filled = _ring_push(buf, state, abs(psi), RMS_SUM, RMS_POS, RMS_FILLED)
+    den = filled - 1 if filled > 1 else 1
+    return math.sqrt(state[RMS_SUM] / den)
+
+
+@njit(cache=True, nogil=True)
+def sliding_rms_block(kind: int, buf: np.ndarray, state: np.ndarray, x: np.ndarray, out: np.ndarray) -> None:
+    """Run :func:`envelope_tick` over x (n, channels)."""
     for i in range(x.shape[0]):
         for c in range(x.shape[1]):
-            out[i, c] = sliding_rms_tick(buf[c], state[c], x[i, c])
+            out[i, c] = envelope_tick(kind, buf[c], state[c], x[i, c])
 
 
 def _batch(x: np.ndarray) -> np.ndarray:
@@ -211,12 +244,15 @@ class MovingAverage:
 
 
 class SlidingRms:
-    """Streaming per-sample Eq 16 RMS over the last ``window_ms`` per channel, input unit in and out."""
+    """Streaming per-sample Eq 16 RMS over the last ``window_ms`` per channel, input unit in and
+    out; ``kind="tkeo"`` gives the Teager-Kaiser envelope of :func:`envelope_tick` instead."""
 
-    def __init__(self, fs_hz: float, n_channels: int = 1, window_ms: float = 100.0) -> None:
+    def __init__(self, fs_hz: float, n_channels: int = 1, window_ms: float = 100.0, kind: str = "rms") -> None:
         self.fs_hz = fs_hz
         self.n_channels = n_channels
         self.window_ms = window_ms
+        self.kind = kind
+        self.code = envelope_code(kind)
         self.window_n = ms_to_samples(window_ms, fs_hz, "window_ms")
         self.reset()
 
@@ -229,14 +265,14 @@ class SlidingRms:
         x1 = vector(x, self.n_channels, "x")
         out = np.empty(self.n_channels)
         for c in range(self.n_channels):
-            out[c] = sliding_rms_tick(self.buf[c], self.state[c], float(x1[c]))
+            out[c] = envelope_tick(self.code, self.buf[c], self.state[c], float(x1[c]))
         return out
 
     def process_block(self, x: np.ndarray) -> np.ndarray:
         """Block (n, channels) -> RMS (n, channels); state carries over to the next call."""
         x2 = block(x, self.n_channels, "x")
         out = np.empty_like(x2)
-        sliding_rms_block(self.buf, self.state, x2, out)
+        sliding_rms_block(self.code, self.buf, self.state, x2, out)
         return out
 
 
@@ -255,11 +291,11 @@ def moving_average(
     return res
 
 
-def sliding_rms(x: np.ndarray, fs_hz: float, window_ms: float = 100.0) -> np.ndarray:
+def sliding_rms(x: np.ndarray, fs_hz: float, window_ms: float = 100.0, kind: str = "rms") -> np.ndarray:
     """Batch form of :class:`SlidingRms` on a whole (n,) or (n, channels) recording."""
     arr = _batch(x)
     two_d = arr.reshape(len(arr), -1)
-    return SlidingRms(fs_hz, two_d.shape[1], window_ms).process_block(two_d).reshape(arr.shape)
+    return SlidingRms(fs_hz, two_d.shape[1], window_ms, kind).process_block(two_d).reshape(arr.shape)
 
 
 def rms(x: np.ndarray) -> np.ndarray | float:

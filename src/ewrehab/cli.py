@@ -73,17 +73,19 @@ def fusion(
     cycles: Annotated[int, typer.Option(help="force cycles (the first 10 calibrate)")] = 30,
     out_dir: Annotated[Path, typer.Option("--out", help="report folder")] = Path("report"),
     as_json: Annotated[bool, typer.Option("--json", help="print one JSON object")] = False,
-    rms_window_ms: Annotated[float, typer.Option(help="Eq 16 RMS window, ms")] = 100.0,
+    rms_window_ms: Annotated[Optional[float], typer.Option(help="Eq 16 RMS window, ms (default: the chain's)")] = None,
     threshold: Annotated[float, typer.Option(help="intention threshold, N")] = 2.0,
+    preset: Annotated[Optional[str], typer.Option(help="named chain settings, e.g. 'paper' (default: the chain's defaults)")] = None,
 ) -> None:
     """Run the fusion experiment on the virtual subject: Table 1 and the lead time (Eq 31)."""
     from .experiments.fusion import PAPER_LEAD_MS, PAPER_TABLE1, FusionExperimentConfig, run_fusion_experiment, total_samples
     from .fusion.chain import ChainConfig
     from .report import write_report
 
+    chain_kw = {"min_duration_ms": 20.0, "threshold_n": threshold} | (
+        {} if rms_window_ms is None else {"rms_window_ms": rms_window_ms})
     cfg = FusionExperimentConfig(seed=seed, cycles=cycles,
-                                 chain=ChainConfig(min_duration_ms=20.0, rms_window_ms=rms_window_ms,
-                                                   threshold_n=threshold))
+                                 chain=ChainConfig.preset(preset, **chain_kw) if preset else ChainConfig(**chain_kw))
     show = not as_json and err.is_terminal
     with Progress(TextColumn("fusion"), BarColumn(), TimeRemainingColumn(), console=err, disable=not show) as bar:
         task = bar.add_task("fusion", total=total_samples(cfg))
@@ -121,6 +123,13 @@ def _signal_chain_config(fs_hz: float, rms_window_ms: float, notch_hz: Optional[
     return ChainConfig(fs_hz=fs_hz, rms_window_ms=rms_window_ms, notch_hz=notch_hz, **kw)
 
 
+def _chain_default(name: str):
+    """The chain's default for one of its settings (so the CLI follows ChainConfig)."""
+    from .fusion.chain import ChainConfig
+
+    return ChainConfig.model_fields[name].default
+
+
 @app.command()
 @user_errors
 def calibrate(
@@ -131,7 +140,7 @@ def calibrate(
     fs: Annotated[Optional[float], typer.Option("--fs", help="sampling rate, Hz, if there is no time column")] = None,
     emg_unit: Annotated[Optional[str], typer.Option(help="V, mV or uV, when the column name has no suffix")] = None,
     force_unit: Annotated[Optional[str], typer.Option(help="N or kN, when the column name has no suffix")] = None,
-    rms_window_ms: Annotated[float, typer.Option(help="Eq 16 RMS window, ms")] = 100.0,
+    rms_window_ms: Annotated[Optional[float], typer.Option(help="Eq 16 RMS window, ms (default: the chain's)")] = None,
     notch_hz: Annotated[Optional[float], typer.Option(help="mains notch, Hz (0 for none)")] = 50.0,
     as_json: Annotated[bool, typer.Option("--json")] = False,
 ) -> None:
@@ -139,11 +148,14 @@ def calibrate(
     from .io.recordings import load_recording
     from .sensing.emg_force import QuadraticForceModel
 
+    rms_window_ms = _chain_default("rms_window_ms") if rms_window_ms is None else rms_window_ms
+
     rec = load_recording(rec_path, [emg], force, fs_hz=fs, emg_unit=emg_unit, force_unit=force_unit,
                          min_duration_s=2 * rms_window_ms * 1e-3)
     cc = _signal_chain_config(rec.fs_hz, rms_window_ms, notch_hz or None)
     model = QuadraticForceModel(muscle=rec.emg_names[0]).fit(cc.emg_rms(rec.emg[:, 0]), rec.force)
-    d = model.save(model_out, extra={"fs_hz": rec.fs_hz, "rms_window_ms": rms_window_ms, "notch_hz": cc.notch_hz})
+    d = model.save(model_out, extra={"fs_hz": rec.fs_hz, "rms_window_ms": rms_window_ms, "notch_hz": cc.notch_hz,
+                                     "envelope": cc.envelope})
     if as_json:
         _print_json(d | {"out": str(model_out)})
     else:
@@ -158,14 +170,14 @@ def calibrate(
 def fuse(
     rec_path: Annotated[Path, typer.Argument(metavar="REC", help="recording: CSV, Parquet or XDF")],
     model_path: Annotated[Path, typer.Option("--model", help="model JSON from `ewrehab calibrate`")],
-    gain: Annotated[float, typer.Option(help="Kalman gain per fusion period, (0, 1]")] = 0.4,
+    gain: Annotated[Optional[float], typer.Option(help="Kalman gain per fusion period, (0, 1] (default: the chain's)")] = None,
     threshold: Annotated[float, typer.Option(help="intention threshold, force units (N)")] = 2.0,
     fs: Annotated[Optional[float], typer.Option("--fs", help="sampling rate, Hz, if there is no time column")] = None,
     emg: Annotated[Optional[str], typer.Option(help="sEMG column (default: the model's)")] = None,
     force: Annotated[str, typer.Option(help="force column (N)")] = "force",
     emg_unit: Annotated[Optional[str], typer.Option(help="V, mV or uV, when the column name has no suffix")] = None,
     force_unit: Annotated[Optional[str], typer.Option(help="N or kN, when the column name has no suffix")] = None,
-    fusion_period_ms: Annotated[float, typer.Option(help="period over which the gain applies, ms")] = 50.0,
+    fusion_period_ms: Annotated[Optional[float], typer.Option(help="period over which the gain applies, ms (default: the chain's)")] = None,
     hysteresis: Annotated[float, typer.Option(help="intention hysteresis, N")] = 0.0,
     min_duration_ms: Annotated[float, typer.Option(help="intention minimum duration, ms")] = 20.0,
     fused_out: Annotated[Path, typer.Option("--out", help="CSV of the fused force and intent")] = Path("fused.csv"),
@@ -182,14 +194,17 @@ def fuse(
 
     model = QuadraticForceModel.load(model_path)
     meta = model.extra_
-    rms_window_ms = float(meta.get("rms_window_ms", 100.0))
+    gain = _chain_default("gain") if gain is None else gain
+    fusion_period_ms = _chain_default("fusion_period_ms") if fusion_period_ms is None else fusion_period_ms
+    rms_window_ms = float(meta.get("rms_window_ms") or 100.0)  # files without one were made with 100 ms
     rec = load_recording(rec_path, [emg or model.muscle], force, fs_hz=fs, emg_unit=emg_unit, force_unit=force_unit,
                          min_duration_s=2 * rms_window_ms * 1e-3)
     model_fs = meta.get("fs_hz")
     if model_fs is not None and abs(model_fs - rec.fs_hz) > 0.01 * rec.fs_hz:
         raise UserInputError(f"the model was calibrated at {model_fs:g} Hz but the recording is at {rec.fs_hz:g} Hz: "
                              "calibrate at the recording's rate")
-    cc = _signal_chain_config(rec.fs_hz, rms_window_ms, meta.get("notch_hz", 50.0), gain=gain,
+    cc = _signal_chain_config(rec.fs_hz, rms_window_ms, meta.get("notch_hz", 50.0), envelope=meta.get("envelope") or "rms",
+                              gain=gain,
                               fusion_period_ms=fusion_period_ms, threshold_n=threshold, hysteresis_n=hysteresis,
                               min_duration_ms=min_duration_ms)
     chain = IntentionChain(cc, [FusedChannel(rec.emg_names[0], [(0, model)])], n_emg=1)

@@ -108,8 +108,8 @@ class FusedChannel:
     ``gain`` overrides the chain's Kalman gain for this channel; a channel with no sEMG terms
     defaults to 1 (nothing to fuse: the measurement passes unchanged). A measured force beyond
     half the intention threshold in a direction that none of the channel's muscles produces is
-    also passed unchanged (K = 1 for that sample): the biceps cannot tell the filter anything
-    about elbow extension.
+    also passed unchanged (the pass-through switch of the module docstring): the biceps cannot
+    tell the filter anything about elbow extension.
     """
 
     name: str

@@ -13,9 +13,12 @@ The innovation is the standard ``y_k - H x^-_k`` (the printed Eq 18 has ``H x_{k
 
 Design by target gain: the paper quotes the converged gain ``K`` (0.3 ... 0.6). A gain applied
 every 1 ms sample forgets the sEMG increment within 1/K samples (a few ms) and gives no lead, so
-``K`` is stated per *fusion period* ``T_f`` (default 50 ms, the W_Trans step of Eq 15): the
-per-sample filter is designed so that the measurement pulls the estimate by the fraction K per
-``T_f``, i.e. ``(1 - k_s)**N = 1 - K`` with ``N = T_f*fs``. ``Q`` and ``R`` follow from the
+``K`` is stated per *fusion period* ``T_f`` (our choice, not the paper's: the paper's K_k is
+the per-step gain of Eq 18, and its 50 ms W_Trans belongs to Eq 15's framing of the
+active-segment envelope, not to the RMS or the fusion): the per-sample filter is designed so
+that the measurement pulls the estimate by the fraction K per ``T_f``, i.e.
+``(1 - k_s)**N = 1 - K`` with ``N = T_f*fs``; the per-sample K_k that actually runs is k_s
+(0.0071, 0.0102, 0.0138, 0.0182 for K = 0.3 ... 0.6 per 50 ms at 1 kHz). ``Q`` and ``R`` follow from the
 discrete algebraic Riccati equation in closed form and are checked with
 :func:`scipy.linalg.solve_discrete_are`. ``K = 1`` gives ``R = 0`` and reproduces the measured
 force exactly.

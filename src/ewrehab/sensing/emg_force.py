@@ -95,6 +95,7 @@ class _ModelFile(ValidatedModel):
     fs_hz: float | None = Field(None, gt=0.0)
     rms_window_ms: float | None = Field(None, gt=0.0)
     notch_hz: float | None = Field(None, gt=0.0)
+    envelope: Literal["rms", "tkeo"] | None = None
 
     @field_validator("direction", mode="before")
     @classmethod

@@ -25,7 +25,7 @@ def _model():
 
 def test_chain_equals_stages_in_sequence(rec):
     fs = rec.fs_hz
-    cfg = ChainConfig(gain=0.4)
+    cfg = ChainConfig()
     model = _model()
     chain = IntentionChain(cfg, [FusedChannel("elbow", [(0, model)])], n_emg=3, geometry=rec.geometry)
     rest = rec.t < rec.cycles[0][0] - 0.05
@@ -34,13 +34,13 @@ def test_chain_equals_stages_in_sequence(rec):
 
     filt = filter_emg(rec.emg, fs, notch_hz=50.0)
     np.testing.assert_array_equal(out.emg_filtered, filt)
-    rms = sliding_rms(filt, fs, 100.0)
+    rms = sliding_rms(filt, fs, cfg.rms_window_ms, cfg.envelope)
     np.testing.assert_array_equal(out.rms, rms)
     np.testing.assert_allclose(out.f_emg[:, 0], model.predict(rms[:, 0]), rtol=1e-12, atol=1e-12)
     tau = ForceTorqueConverter(rec.geometry).tare(rec.force_sensor[rest], rec.q[rest]).process_block(rec.force_sensor, rec.q)
     lever = np.array([elbow_lever_m(q, rec.geometry) for q in rec.q])
     np.testing.assert_allclose(out.f_measured[:, 0], tau[:, 0] / lever, rtol=1e-12, atol=1e-12)
-    kf = KalmanFusion(fs, gain=0.4)  # from rest, as the chain starts
+    kf = KalmanFusion(fs, cfg.gain, cfg.fusion_period_ms)  # from rest, as the chain starts
     st = kf.state[0].copy()
     fused, prev = np.empty(len(out.fused)), 0.0
     for i, (fe, fm) in enumerate(zip(out.f_emg[:, 0], out.f_measured[:, 0])):

@@ -295,7 +295,7 @@ def tracking(
 def compliance(
     seed: Annotated[int, typer.Option(help="virtual subject (and plant) seed")] = 0,
     quick: Annotated[bool, typer.Option(help="a few seconds of simulation, tiny tuning budget")] = False,
-    gain: Annotated[float, typer.Option(help="Kalman gain of the fused input")] = 0.4,
+    gain: Annotated[Optional[float], typer.Option(help="Kalman gain of the fused input (default: the chain's)")] = None,
     out_dir: Annotated[Path, typer.Option("--out", help="report folder")] = Path("report/compliance"),
     as_json: Annotated[bool, typer.Option("--json", help="print one JSON object")] = False,
 ) -> None:
@@ -306,7 +306,8 @@ def compliance(
     from .report import write_page
     from .report_control import compliance_section
 
-    ChainConfig(gain=gain)  # reject a bad gain before the long tuning
+    if gain is not None:
+        ChainConfig(gain=gain)  # reject a bad gain before the long tuning
     prog = _progress_printer(not as_json and err.is_terminal)
     tuning = tune_controllers(seed=seed, quick=quick, progress=prog)
     res = run_compliance(tuning.controllers, tuning.controllers["PD"], seed=seed, quick=quick, gain=gain, progress=prog)

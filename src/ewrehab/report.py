@@ -38,7 +38,7 @@ def save_figure(fig, path: Path) -> str:
 def figures(result: FusionResult, out: Path) -> dict[str, str]:
     """Write the figures; returns {caption: file name}."""
     rec = result.recording
-    run = next((r for r in result.runs if abs(r.gain - 0.4) < 1e-9), result.runs[0])
+    run = next((r for r in result.runs if abs(r.gain - result.config.chain.gain) < 1e-9), result.runs[0])
     o = run.output
     sl = _window(result)
     t = rec.t[sl]

@@ -157,13 +157,16 @@ class ComplianceResult:
     logs: dict[str, SessionLog] = field(default_factory=dict)
 
 
-def run_compliance(controllers: dict, reference_controller, seed: int = 0, quick: bool = False, gain: float = 0.4,
+def run_compliance(controllers: dict, reference_controller, seed: int = 0, quick: bool = False,
+                   gain: float | None = None,
                    plant_params: PlantParams | None = None,
                    progress: Callable[[str], None] | None = None) -> ComplianceResult:
     """Table 3 for ``controllers`` (name -> controller, tuned) with the fused input, against the
-    reference configuration (measured force only, ``reference_controller`` = PD)."""
+    reference configuration (measured force only, ``reference_controller`` = PD); ``gain`` None
+    is the chain's default."""
     cycles = 4 if quick else 10
     base = ChainConfig(min_duration_ms=20.0)
+    gain = base.gain if gain is None else gain
     table3, vd_rows, t_react_ms, logs = [], [], {}, {}
     vd = ADMITTANCE.model_copy(update={"variable_damping": VariableDampingParams()})
     for joint in JOINTS:

@@ -54,13 +54,16 @@ from .kalman import KalmanFusion, kalman_tick
 # Named settings of the lead-time design (envelope, RMS window, fusion period, gain).
 # "paper": the settings this project first read from the paper (Eq 16 RMS over 100 ms, K = 0.4
 # per 50 ms; the paper itself gives K = 0.4 but neither an RMS window nor a fusion period).
+# "sweep": the design `ewrehab sweep` chose by its criterion (docs/results.md); the defaults.
 PRESETS: dict[str, dict] = {
     "paper": {"envelope": "rms", "rms_window_ms": 100.0, "fusion_period_ms": 50.0, "gain": 0.4},
+    "sweep": {"envelope": "tkeo", "rms_window_ms": 100.0, "fusion_period_ms": 25.0, "gain": 0.6},
 }
 
 
 class ChainConfig(ValidatedModel):
-    """Parameters of the intention chain (units in the names; SI otherwise)."""
+    """Parameters of the intention chain (units in the names; SI otherwise). The lead-time design
+    (envelope, RMS window, fusion period, gain) defaults to the ``"sweep"`` preset."""
 
     fs_hz: float = Field(1000.0, ge=500.0, description="sampling rate")
     band_low_hz: float = Field(20.0, gt=0.0)
@@ -68,13 +71,13 @@ class ChainConfig(ValidatedModel):
     filter_order: int = Field(4, ge=1, le=8)
     notch_hz: float | None = Field(50.0, description="mains notch, 50 or 60 Hz; None for none")
     rms_window_ms: float = Field(100.0, gt=0.0, description="Eq 16 RMS window (the force model's envelope)")
-    envelope: Literal["rms", "tkeo"] = Field("rms", description="the force model's envelope: Eq 16 RMS, or RMS-like of the TKEO")
+    envelope: Literal["rms", "tkeo"] = Field("tkeo", description="the force model's envelope: Eq 16 RMS, or RMS-like of the TKEO")
     segment_window_ms: float = Field(100.0, gt=0.0, description="Eq 15 W_Time")
     segment_step_ms: float = Field(50.0, gt=0.0, description="Eq 15 W_Trans")
     segment_off_peak_fraction: float = Field(
         0.1, ge=0.0, lt=1.0, description="a segment also ends below this fraction of its peak envelope")
-    gain: float = Field(0.4, gt=0.0, le=1.0, description="Kalman gain per fusion period")
-    fusion_period_ms: float = Field(50.0, gt=0.0, description="period over which `gain` applies")
+    gain: float = Field(0.6, gt=0.0, le=1.0, description="Kalman gain per fusion period")
+    fusion_period_ms: float = Field(25.0, gt=0.0, description="period over which `gain` applies")
     threshold_n: float = Field(2.0, gt=0.0, description="intention threshold, force units")
     hysteresis_n: float = Field(0.0, ge=0.0)
     min_duration_ms: float = Field(0.0, ge=0.0)

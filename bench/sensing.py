@@ -273,7 +273,7 @@ def main(argv: list[str] | None = None) -> None:
     print(f"  CPU: {cpu_name()} ({os.cpu_count()} logical CPUs, {platform.machine()}, {platform.system()}); "
           f"{load_note()} at start")
 
-    cfg = ChainConfig()
+    cfg = ChainConfig(envelope="rms")  # the hand-written baselines compute the Eq 16 RMS
     duration = max(batch_s, (warm + n_ticks) / FS_HZ + 1.0) + 3.0
     t0 = time.perf_counter()
     rec = VirtualSubject(seed=0).simulate(duration_s=duration, fs_hz=FS_HZ)

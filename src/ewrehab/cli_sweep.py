@@ -12,6 +12,7 @@ import typer
 from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
 from .cli import _clean, _print_json, app, err, out, user_errors
+from .errors import UserInputError
 
 
 def _write(path: Path, text: str) -> None:
@@ -34,7 +35,7 @@ def sweep(
     from .experiments.sweep import CRITERION, REAL_RECORDINGS, SweepConfig, markdown_table, run_sweep, steps
 
     if data is not None and not data.is_dir():
-        raise typer.BadParameter(f"no such folder: {data}", param_hint="--data")
+        raise UserInputError(f"--data: no such folder: {data}")
     cfg = SweepConfig.quick() if quick else SweepConfig()
     n_real = 0 if data is None else sum((data / rel).is_file() for _, rel, *_ in REAL_RECORDINGS)
     t0 = time.perf_counter()

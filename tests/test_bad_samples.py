@@ -256,3 +256,27 @@ def test_wrong_shapes_at_every_public_entry_point_are_one_line_errors():
     assert r.returncode == 0, f"exit {r.returncode}\n{r.stdout[-2000:]}\n{r.stderr[-3000:]}"
     lines = r.stdout.splitlines()
     assert len(lines) == 45 and all(line.startswith("ok ") for line in lines), r.stdout
+
+
+@pytest.mark.parametrize("edit,needle", [
+    ({"fs_hz": 2000.0}, "calibrated at 2000 Hz"),
+    ({"rms_window_ms": "abc"}, "rms_window_ms"),
+    ({"direction": 5}, "direction"),
+])
+def test_fuse_refuses_a_bad_model_file_in_one_line(tmp_path, edit, needle):
+    from typer.testing import CliRunner
+
+    from ewrehab.cli import app
+
+    emg, force = _pulses(4000)
+    pd = pytest.importorskip("pandas")
+    rec = tmp_path / "rec.csv"
+    pd.DataFrame({"time_s": np.arange(4000) / FS, "biceps_v": emg, "force_n": force}).to_csv(rec, index=False)
+    runner = CliRunner()
+    model = tmp_path / "m.json"
+    r = runner.invoke(app, ["calibrate", str(rec), "--emg", "biceps_v", "--force", "force_n", "--out", str(model)])
+    assert r.exit_code == 0, r.output
+    model.write_text(json.dumps(json.loads(model.read_text()) | edit))
+    r = runner.invoke(app, ["fuse", str(rec), "--model", str(model), "--force", "force_n", "--out", str(tmp_path / "f.csv")])
+    msg = r.stderr if r.stderr else r.output
+    assert r.exit_code == 2 and needle in msg and len(msg.strip().splitlines()) == 1 and "Traceback" not in msg

@@ -61,7 +61,7 @@ def rest_mask(rec) -> np.ndarray:
 def new_chain(rec, cfg: ChainConfig, model: QuadraticForceModel, segments: bool = True) -> IntentionChain:
     """A fresh elbow chain (biceps model), tared on the lead-in rest; active segments fitted if asked."""
     rest = rest_mask(rec)
-    chain = IntentionChain(cfg, [FusedChannel("elbow", [(0, model)])], geometry=rec.geometry)
+    chain = IntentionChain(cfg, [FusedChannel("elbow", [(0, model)])], n_emg=rec.emg.shape[1], geometry=rec.geometry)
     return chain.fit_rest(rec.emg[rest] if segments else None, rec.force_sensor[rest], rec.q[rest])
 
 
@@ -273,7 +273,7 @@ def main(argv: list[str] | None = None) -> None:
     print(f"  CPU: {cpu_name()} ({os.cpu_count()} logical CPUs, {platform.machine()}, {platform.system()}); "
           f"{load_note()} at start")
 
-    cfg = ChainConfig()
+    cfg = ChainConfig(envelope="rms")  # the hand-written baselines compute the Eq 16 RMS
     duration = max(batch_s, (warm + n_ticks) / FS_HZ + 1.0) + 3.0
     t0 = time.perf_counter()
     rec = VirtualSubject(seed=0).simulate(duration_s=duration, fs_hz=FS_HZ)

@@ -178,7 +178,7 @@ def instrumented_session(loop: CompliantLoop, plant, n_ticks: int, q0: np.ndarra
         # --- CompliantLoop.tick(emg, f_sensor, q, qd, dt), written out ---
         o = chain.step(emg, f_sensor=f_sensor, q=rows["q"][i])
         t2 = clock()
-        interaction_tick(o, loop._gather, loop.deadband_n, loop._buf)
+        interaction_tick(o, loop._gather, loop.deadband_n, loop.force_only, loop._buf)
         t3 = clock()
         loop.ref = reference.update(loop.tau_h, dt)
         t4 = clock()

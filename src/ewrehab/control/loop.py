@@ -75,19 +75,22 @@ G_JOINT, G_FUSED, G_LEVER, G_MEAS = range(4)
 
 
 @njit(cache=True, nogil=True)
-def interaction_tick(out: np.ndarray, gather: np.ndarray, deadband_n: float, buf: np.ndarray) -> None:
+def interaction_tick(out: np.ndarray, gather: np.ndarray, deadband_n: float, force_only: bool,
+                     buf: np.ndarray) -> None:
     """Per joint (``gather`` rows, ``G_*`` columns) pick the channel's fused and measured force
-    (N) from the chain output ``out`` and deadband the fused one into a joint torque (N*m):
-    ``buf`` (3, 3) rows = fused, measured, tau_h; joints without a channel get zeros."""
+    (N) from the chain output ``out`` and deadband the fused one (the measured one when
+    ``force_only``) into a joint torque (N*m): ``buf`` (3, 3) rows = fused, measured, tau_h;
+    joints without a channel get zeros."""
     for r in range(3):
         for j in range(3):
             buf[r, j] = 0.0
     for i in range(gather.shape[0]):
         j = gather[i, G_JOINT]
         f = out[gather[i, G_FUSED]]
+        fm = out[gather[i, G_MEAS]]
         buf[0, j] = f
-        buf[1, j] = out[gather[i, G_MEAS]]
-        buf[2, j] = handle_deadband(f, out[gather[i, G_LEVER]], deadband_n)
+        buf[1, j] = fm
+        buf[2, j] = handle_deadband(fm if force_only else f, out[gather[i, G_LEVER]], deadband_n)
 
 
 class CompliantLoop:
@@ -97,6 +100,10 @@ class CompliantLoop:
     fused channel that drives it; joints without a channel get no interaction torque. After each
     tick ``fused`` and ``measured`` (N) hold the joints' channel forces, ``tau_h`` (N*m) the
     deadbanded interaction torque (arrays updated in place) and ``ref`` the reference.
+
+    ``force_only`` (set between ticks, e.g. by the runtime when the safety supervisor declares
+    the sEMG unusable) drives the interaction torque from the measured force instead of the
+    fused one: force-only fusion, K = 1.
     """
 
     def __init__(self, chain: IntentionChain, reference: ReferenceSource, controller: Controller,
@@ -106,6 +113,7 @@ class CompliantLoop:
         self.controller = controller
         self.joint_channels = dict(joint_channels)
         self.deadband_n = deadband_n
+        self.force_only = False
         self._joints = np.array(sorted(self.joint_channels), dtype=np.int64)
         self._chans = np.array([self.joint_channels[j] for j in self._joints], dtype=np.int64)
         lay = chain.layout
@@ -134,6 +142,7 @@ class CompliantLoop:
 
     def tick(self, emg: np.ndarray, f_sensor: np.ndarray, q: np.ndarray, qd: np.ndarray, dt: float) -> np.ndarray:
         """One control period: sEMG (k,) V, sensor force (3,) N, joint state (rad, rad/s) -> motor torque (3,) N*m."""
-        interaction_tick(self.chain.step(emg, f_sensor=f_sensor, q=q), self._gather, self.deadband_n, self._buf)
+        interaction_tick(self.chain.step(emg, f_sensor=f_sensor, q=q), self._gather, self.deadband_n, self.force_only,
+                         self._buf)
         self.ref = self.reference.update(self.tau_h, dt)
         return self.controller.update(JointState(q, qd), self.ref, dt)

@@ -10,16 +10,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..control.reference import minimum_jerk as _mj
 from ..errors import UserInputError
-
-
-def _mj(u: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Minimum-jerk blend s(u) on u in [0, 1] and its first two derivatives (per unit u)."""
-    u = np.clip(u, 0.0, 1.0)
-    s = u**3 * (10 - 15 * u + 6 * u**2)
-    ds = 30 * u**2 * (1 - u) ** 2
-    dds = 60 * u * (1 - u) * (1 - 2 * u)
-    return s, ds, dds
 
 
 def reference_signal(kind: str, duration_s: float, fs_hz: float, q0: np.ndarray, amplitude: np.ndarray,

@@ -1,0 +1,486 @@
+"""One session: the backend's devices, the safety supervisor, the compliant loop and the
+recording, driven tick by tick by the clock.
+
+One tick (:meth:`Session.tick`): read sEMG, force, drives and e-stop -> the supervisor's input
+check -> the control step (calibrating/paused: hold the pose with the same controller;
+training: :meth:`CompliantLoop.tick` on the supervisor's sEMG) -> the supervisor's command
+check -> write its output to the drives -> hand the tick's record to the writer. A fault or a
+stop request starts the supervisor's safe stop; the session ends ``hold_after_stop_s`` after the
+torque reached zero, so the recording shows the robot at rest.
+
+The training modes (``passive``, ``active-assist``, ``active``, ``resistive``) are reference
+sources of the same loop (:mod:`ewrehab.control.reference`), with the same admittance model
+and controller objects.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from numba import njit
+
+from ..control.admittance import AdmittanceFilter, AdmittanceParams
+from ..control.controllers import DESMC, PD, DESMCParams, PDParams
+from ..control.loop import CompliantLoop
+from ..control.reference import AssistedRepetitions, MinimumJerkRepetitions, ResistedAdmittance
+from ..control.types import JointState, Reference
+from ..fusion.chain import ChainConfig, IntentionChain, robot_chain
+from ..hardware.base import DRIVE_OK
+from ..hardware.sim import SimFault, SimRobot
+from ..joints import JOINTS
+from ..plant.dynamics import PlantParams, nominal_model
+from ..safety.supervisor import (F_EXTERNAL, F_OVERRUN, F_WRITER, FAULTS, W_CLIP, WARNINGS, Supervisor,
+                                 describe)
+from ..sensing.emg_force import QuadraticForceModel
+from ..storage.session_file import SessionWriter, StreamSpec
+from .clock import TickClock, frozen_gc, realtime_restore, realtime_setup
+from .config import RunConfig
+from .snapshot import IDX, Snapshot
+from .state import SessionStateMachine, State, Transition
+
+MODES = ("passive", "active-assist", "active", "resistive")
+EMG_NAMES = ("biceps", "pronator_teres", "supinator")
+TICK_COLUMNS = (("t_s", "late_us", "state", "faults", "warnings", "force_only", "compute_us")
+                + tuple(f"{k}_{j}_{u}" for k, u in (("q", "rad"), ("qd", "rad_s"), ("q_ref", "rad"),
+                                                    ("qd_ref", "rad_s"), ("tau_ctrl", "nm"), ("tau_cmd", "nm"),
+                                                    ("tau_applied", "nm"), ("tau_h", "nm"), ("fused", "n"),
+                                                    ("measured", "n"))
+                        for j in JOINTS))
+TICK_UNITS = ("s", "us", "", "", "", "", "us") + tuple(u for u in ("rad", "rad/s", "rad", "rad/s", "N*m", "N*m",
+                                                                     "N*m", "N*m", "N", "N") for _ in JOINTS)
+N_SCALARS = 7
+EXIT_OK, EXIT_FAULT = 0, 3
+
+
+@njit(cache=True, nogil=True)
+def put_sample(row, t, x):
+    """``row`` = (t, x...)."""
+    row[0] = t
+    for i in range(x.shape[0]):
+        row[i + 1] = x[i]
+
+
+@njit(cache=True, nogil=True)
+def fill_tick_row(row, scalars, q, qd, q_ref, qd_ref, tau_ctrl, tau_cmd, tau_applied, tau_h, fused, measured):
+    """Write one tick's record into ``row`` (the layout of ``TICK_COLUMNS``)."""
+    n = scalars.shape[0]
+    for i in range(n):
+        row[i] = scalars[i]
+    k = n
+    for v in (q, qd, q_ref, qd_ref, tau_ctrl, tau_cmd, tau_applied, tau_h, fused, measured):
+        for j in range(3):
+            row[k] = v[j]
+            k += 1
+
+
+def streams(emg_rate_hz: float, force_rate_hz: float, tick_rate_hz: float) -> list[StreamSpec]:
+    """The session's streams: per tick, sEMG and force at their own rates."""
+    return [StreamSpec("tick", TICK_COLUMNS, tick_rate_hz, TICK_UNITS),
+            StreamSpec("emg", ("t_s",) + tuple(f"emg_{m}_v" for m in EMG_NAMES), emg_rate_hz,
+                       ("s", "V", "V", "V")),
+            StreamSpec("force", ("t_s", "f_x_n", "f_y_n", "f_z_n"), force_rate_hz, ("s", "N", "N", "N"))]
+
+
+class RepetitionCounter:
+    """Counts low -> high -> low excursions of one joint across the thirds of its range and
+    tracks the range reached (rad)."""
+
+    def __init__(self, lo: float, hi: float) -> None:
+        self.lo3, self.hi3 = lo + (hi - lo) / 3.0, hi - (hi - lo) / 3.0
+        self.count = 0
+        self._zone = 0  # -1 low, +1 high
+        self._been_high = False
+        self.q_min, self.q_max = math.inf, -math.inf
+
+    def update(self, q: float) -> None:
+        if q < self.q_min:
+            self.q_min = q
+        if q > self.q_max:
+            self.q_max = q
+        if q <= self.lo3:
+            if self._zone == 1 and self._been_high:
+                self.count += 1
+            self._zone, self._been_high = -1, False
+        elif q >= self.hi3:
+            if self._zone == -1:
+                self._been_high = True
+            self._zone = 1
+
+
+@dataclass
+class SessionResult:
+    """How a session ended."""
+
+    state: State
+    exit_code: int
+    reason: str
+    faults: list[dict]
+    timing: dict
+    metrics: dict
+    realtime: dict
+    transitions: list[Transition] = field(default_factory=list)
+
+
+def _controller(cfg: RunConfig, plant_params: PlantParams):
+    model = nominal_model(0.2, cfg.backend.seed, plant_params)
+    if cfg.gains.controller == "pd":
+        return PD(PDParams(kp=cfg.gains.kp, kd=cfg.gains.kd), model=model)
+    return DESMC(DESMCParams(), model=model)
+
+
+class Session:
+    """One training session on the configured backend, recorded into ``folder``.
+
+    ``faults`` injects faults into the sim backend (tests); ``snapshot`` receives the live-view
+    snapshot (and carries the view's e-stop and pause requests); ``meta`` goes into the session
+    file's metadata. :meth:`run` returns a :class:`SessionResult`; :meth:`request_stop` (a signal
+    handler) and :meth:`request_estop` may be called from anywhere.
+    """
+
+    def __init__(self, cfg: RunConfig, folder: Path, *, faults: Sequence[SimFault] = (),
+                 snapshot: Snapshot | None = None, meta: dict | None = None, hold_after_stop_s: float = 0.1) -> None:
+        self.cfg = cfg
+        s = cfg.session
+        self.dt = 1.0 / s.rate_hz
+        self.j = cfg.joint_index
+        self.range = cfg.range_rad()
+        self.q0 = cfg.start_rad()
+        rest_n = int(round(cfg.calibration.rest_s / self.dt))
+        contr_s = 2.2 * cfg.calibration.force_model_contractions + (1.0 if cfg.calibration.force_model_contractions
+                                                                    else 0.0)
+        self.cal_n = (rest_n, int(round(contr_s / self.dt)))
+        self.train_n = int(round(s.duration_s / self.dt))
+        self.hold_after_n = max(1, int(round(hold_after_stop_s / self.dt)))
+        max_ticks = sum(self.cal_n) + self.train_n + 2 * self.hold_after_n + 1000
+        self.clock = TickClock(self.dt, s.realtime, max_ticks)
+        self.plant_params = PlantParams(fs_hz=s.rate_hz)
+        self.robot = SimRobot(s.joint, self.q0, self.clock.now, seed=cfg.backend.seed, plant_params=self.plant_params,
+                              faults=faults)
+        self.dev = self.robot.backend
+        self.supervisor = Supervisor(cfg.safety_limits(), self.dt, self.dev.emg.n_channels)
+        self.controller = _controller(cfg, self.plant_params)
+        self.chain_config = ChainConfig(fs_hz=s.rate_hz, gain=cfg.gains.fusion_gain, min_duration_ms=20.0)
+        self.geometry = self.plant_params.geometry
+        self.admittance = AdmittanceFilter(AdmittanceParams(
+            m_a=cfg.gains.admittance_m, b_a=cfg.gains.admittance_b, q_min=tuple(self.range[:, 0]),
+            q_max=tuple(self.range[:, 1])), self.q0)
+        self.source = self._reference_source()
+        self.loop = self._loop(robot_chain(self.chain_config, self.geometry))
+        self.reps = RepetitionCounter(*self.range[self.j])
+        self.snapshot = snapshot
+        self.folder = Path(folder)
+        self.writer = SessionWriter(self.folder, streams(self.dev.emg.rate_hz, self.dev.force.rate_hz, s.rate_hz),
+                                    {"config": cfg.model_dump(mode="json"), **(meta or {})})
+        self._tick_buf = self.writer.stream("tick")
+        self._emg_buf = self.writer.stream("emg")
+        self._force_buf = self.writer.stream("force")
+        self.sm = SessionStateMachine(self._on_transition)
+        self._stop_request = ""
+        self._estop_request = ""
+        self._pause_seen = 0.0
+        # preallocated tick state
+        self._hold = Reference(self.q0.copy(), np.zeros(3), np.zeros(3))
+        d = self.dev.drives.reading
+        self._js = JointState(d.q, d.qd)
+        self._zero3 = np.zeros(3)
+        self._tau_ctrl = np.zeros(3)
+        self._scalars = np.zeros(N_SCALARS)
+        self._emg_seq = self._f_seq = 0
+        self._warn_prev = 0
+        self._n = 0
+        self._k_state = 0
+        self._safe_ticks = 0
+        self._trip_handled = False
+        self._compute_us = np.zeros(max_ticks)
+        self.faults: list[dict] = []
+        self._cal_emg = np.zeros((max(rest_n, self.cal_n[1]), self.dev.emg.n_channels))
+        self._cal_f = np.zeros((max(rest_n, self.cal_n[1]), 3))
+        self._cal_q = np.zeros((rest_n, 3))
+        self._cal_chain: IntentionChain | None = None
+        self._fit_thread: threading.Thread | None = None
+        self._fitted: CompliantLoop | None = None
+        self.force_models: dict[str, QuadraticForceModel] = {}
+
+    # -- construction ----------------------------------------------------------------------
+
+    def _reference_source(self):
+        m, c, (lo, hi) = self.cfg.session.mode, self.cfg.modes, self.range[self.j]
+        if m == "passive":
+            return MinimumJerkRepetitions(self.j, lo, hi, c.passive_move_s, c.passive_pause_s)
+        if m == "active-assist":
+            return AssistedRepetitions(self.admittance, self.j, lo, hi, c.assist_move_s, c.assist_detect_ms)
+        if m == "resistive":
+            return ResistedAdmittance(self.admittance, c.resist_nm)
+        return self.admittance
+
+    def _loop(self, chain: IntentionChain) -> CompliantLoop:
+        return CompliantLoop(chain, self.source, self.controller, {self.j: self.j}, self.cfg.gains.deadband_n)
+
+    # -- requests (any thread, signal handlers) -----------------------------------------------
+
+    def request_stop(self, reason: str) -> None:
+        """End the session through a safe stop (not a fault)."""
+        self._stop_request = self._stop_request or reason
+
+    def request_estop(self, reason: str) -> None:
+        """An e-stop from outside the backend (terminal key, signal): a fault."""
+        self._estop_request = self._estop_request or reason
+
+    # -- events ----------------------------------------------------------------------------
+
+    def _on_transition(self, tr: Transition) -> None:
+        self.writer.event(tr.t_s, "state", f"{tr.src.name.lower()} -> {tr.dst.name.lower()}: {tr.reason}")
+
+    def _warn_events(self, t: float, warn: int) -> None:
+        new = warn & ~self._warn_prev
+        if new:
+            self.writer.event(t, "warning", describe(new, WARNINGS))
+        self._warn_prev = warn
+
+    # -- calibration -------------------------------------------------------------------------
+
+    def _calibrate_tick(self, t: float, emg: np.ndarray, f: np.ndarray, q: np.ndarray) -> None:
+        rest_n, contr_n = self.cal_n
+        i = self._k_state
+        if i < rest_n:
+            self._cal_emg[i], self._cal_f[i], self._cal_q[i] = emg, f, q
+        elif i == rest_n:
+            self.writer.event(t, "calibration", f"tare and sEMG rest baseline from {rest_n} samples")
+            rest = (self._cal_emg[:rest_n].copy(), self._cal_f[:rest_n].copy(), self._cal_q.copy())
+            self._rest = rest
+            self._cal_chain = robot_chain(self.chain_config, self.geometry).fit_rest(*rest)
+            self._meas = self._cal_chain.layout["f_measured"]
+        if i >= rest_n and i - rest_n < contr_n:
+            k = i - rest_n
+            out = self._cal_chain.step(emg, f_sensor=f, q=q)
+            self._cal_emg[k] = emg
+            self._cal_f[k] = out[self._meas]
+        if i == rest_n + contr_n and self._fit_thread is None:
+            self._fit_thread = threading.Thread(target=self._fit, name="ewrehab-calibration-fit", daemon=True)
+            self._fit_thread.start()
+            if not self.cfg.session.realtime:
+                self._fit_thread.join()  # as fast as possible: deterministic, nothing to keep in time
+        if self._fitted is not None and self._fit_thread is not None and not self._fit_thread.is_alive():
+            self.loop = self._fitted
+            self.loop.reset(self._hold.q)
+            self.sm.to(State.READY, t, "calibrated: " + (", ".join(
+                f"{k} R2 {m.r2_:.2f}" for k, m in self.force_models.items()) or "no sEMG force model"))
+            self.sm.to(State.TRAINING, t, f"{self.cfg.session.mode} training of the {self.cfg.session.joint}")
+            self._k_state = -1  # the tick's increment makes the first training tick 0
+
+    def _fit(self) -> None:
+        """Fit the sEMG force models on the guided contractions (off the tick path) and build the loop."""
+        _, n = self.cal_n
+        models: dict[str, QuadraticForceModel] = {}
+        if n > 0:
+            emg, f = self._cal_emg[:n], self._cal_f[:n]
+            rms = self.chain_config.emg_rms(emg)
+            joint = self.cfg.session.joint
+            if joint == "elbow":
+                models["biceps"] = QuadraticForceModel("biceps", 1).fit(rms[:, 0], np.maximum(f[:, 0], 0.0))
+            elif joint == "radioulnar":
+                models["supinator"] = QuadraticForceModel("supinator", 1).fit(rms[:, 2], np.maximum(f[:, 2], 0.0))
+                models["pronator"] = QuadraticForceModel("pronator_teres", -1).fit(rms[:, 1], np.maximum(-f[:, 2], 0.0))
+            self.supervisor.set_emg_peak(float(np.max(np.abs(emg))))
+        self.force_models = models
+        chain = robot_chain(self.chain_config, self.geometry, models.get("biceps"), models.get("supinator"),
+                            models.get("pronator")).fit_rest(*self._rest)
+        self._fitted = self._loop(chain)
+
+    # -- the tick --------------------------------------------------------------------------------
+
+    def tick(self, t: float) -> None:
+        """One control period at time ``t`` (s)."""
+        c0 = time.perf_counter()
+        dev, sup = self.dev, self.supervisor
+        e = dev.emg.read()
+        f = dev.force.read()
+        d = dev.drives.read()
+        estop = dev.estop.read()
+        emg_new, f_new = e.seq != self._emg_seq, f.seq != self._f_seq
+        self._emg_seq, self._f_seq = e.seq, f.seq
+        extra = 0
+        if self.clock.late_s * 1e3 > sup.limits.overrun_fault_ms:
+            extra |= F_OVERRUN
+        if self.writer.overflowed:
+            extra |= F_WRITER
+        if self.snapshot is not None and self.snapshot.estop_requested:
+            self.request_estop("e-stop key")
+        if self._estop_request:
+            extra |= F_EXTERNAL
+        sup.check_inputs(t, e.x, e.t_s, emg_new, f.x, f.t_s, f_new, d.q, d.qd, d.t_s, d.status != DRIVE_OK, estop,
+                         extra)
+        if sup.warnings != self._warn_prev:
+            self._warn_events(t, sup.warnings & ~W_CLIP)
+        if not sup.emg_ok and not self.loop.force_only:
+            self.loop.force_only = True
+            self.writer.event(t, "warning", "sEMG unusable: force-only fusion (K = 1) from now on")
+        state = self.sm.state
+        if not sup.tripped:
+            if self._stop_request:
+                sup.begin_stop(t, self._stop_request)
+            elif state is State.TRAINING and self._k_state >= self.train_n:
+                sup.begin_stop(t, f"training time {self.cfg.session.duration_s:g} s reached")
+        # control
+        if sup.tripped:
+            tau = None
+        elif state is State.TRAINING:
+            tau = self.loop.tick(sup.emg_safe, f.x, d.q, d.qd, self.dt)
+            self.reps.update(d.q[self.j])
+            self._pause_check(t, d.q)
+        else:
+            if state is State.CALIBRATING:
+                self._calibrate_tick(t, sup.emg_safe, f.x, d.q)
+            elif state is State.PAUSED:
+                self._pause_check(t, d.q)
+            tau = self.controller.update(self._js, self._hold, self.dt)
+        self._k_state += 1
+        cmd = sup.check_command(t, tau)
+        if sup.tripped and not self._trip_handled:
+            self._trip_handled = True
+            self._on_trip(t, d.fault if d.status != DRIVE_OK else "")
+        if sup.brake and not d.brake:
+            dev.drives.brake(True)
+        dev.drives.write(cmd)
+        # record
+        if tau is not None:
+            self._tau_ctrl[:] = tau
+        lp = self.loop
+        ref = lp.ref if self.sm.state is State.TRAINING else self._hold
+        sc = self._scalars
+        sc[0], sc[1], sc[2], sc[3], sc[4], sc[5] = (t, self.clock.late_s * 1e6, float(self.sm.state), sup.faults,
+                                                    sup.warnings, lp.force_only)
+        sc[6] = (time.perf_counter() - c0) * 1e6
+        if self._n < len(self._compute_us):
+            self._compute_us[self._n] = sc[6]
+        fill_tick_row(self._tick_buf.next_row(), sc, d.q, d.qd, ref.q, ref.qd, self._tau_ctrl, cmd, d.tau,
+                      lp.tau_h, lp.fused, lp.measured)
+        if emg_new:
+            put_sample(self._emg_buf.next_row(), e.t_s, e.x)
+        if f_new:
+            put_sample(self._force_buf.next_row(), f.t_s, f.x)
+        self.writer.poll(t)
+        self._n += 1
+        if self.snapshot is not None and self._n % 10 == 0:
+            self._publish(t, d.q, ref.q, sc[6])
+        if sup.safe:
+            self._safe_ticks += 1
+
+    def _pause_check(self, t: float, q: np.ndarray) -> None:
+        if self.snapshot is None:
+            return
+        req = self.snapshot.a[IDX["pause_request"]]
+        if req == self._pause_seen:
+            return
+        self._pause_seen = req
+        if self.sm.state is State.TRAINING:
+            self._hold.q[:] = q
+            self.sm.to(State.PAUSED, t, "pause key")
+        else:
+            self.loop.reset(q)
+            self.sm.to(State.TRAINING, t, "resume key")
+
+    def _on_trip(self, t: float, drive_reason: str) -> None:
+        sup = self.supervisor
+        if sup.trip_faults:
+            reason = sup.trip_reason
+            if drive_reason:
+                reason += f" ({drive_reason})"
+            if sup.trip_faults & F_EXTERNAL:
+                reason += f" ({self._estop_request})"
+            self.faults.append({"t_s": t, "reason": reason, "bits": int(sup.trip_faults), "state": self.sm.state.name.lower()})
+            self.writer.event(t, "fault", reason)
+            self.sm.to(State.FAULT, t, reason)
+        else:
+            self.writer.event(t, "stop", sup.trip_reason)
+
+    def _publish(self, t: float, q: np.ndarray, q_ref: np.ndarray, compute_us: float) -> None:
+        a = self.snapshot.begin()
+        a[IDX["t_s"]], a[IDX["state"]], a[IDX["mode"]] = t, float(self.sm.state), MODES.index(self.cfg.session.mode)
+        a[IDX["joint"]] = self.j
+        a[IDX["force_n"]], a[IDX["fused_n"]] = self.loop.measured[self.j], self.loop.fused[self.j]
+        a[IDX["q_deg"]], a[IDX["q_ref_deg"]] = math.degrees(q[self.j]), math.degrees(q_ref[self.j])
+        a[IDX["repetitions"]] = self.reps.count
+        a[IDX["period_err_us"]], a[IDX["overruns"]] = self.clock.late_s * 1e6, self.clock.overruns
+        a[IDX["compute_us"]] = compute_us
+        sup = self.supervisor
+        a[IDX["faults"]], a[IDX["warnings"]] = sup.trip_faults, sup.warnings_seen
+        a[IDX["force_only"]] = self.loop.force_only
+        a[IDX["time_to_stop_ms"]] = (sup.t_safe_s - sup.t_trip_s) * 1e3 if sup.safe else math.nan
+        a[IDX["duration_s"]] = self.cfg.session.duration_s
+        self.snapshot.commit()
+
+    # -- the session -------------------------------------------------------------------------
+
+    def _warm_up(self) -> None:
+        """Run every kernel once before the clock starts (numba loads its caches on first call)."""
+        chain = robot_chain(self.chain_config, self.geometry)
+        loop = self._loop(chain)
+        z = np.zeros(3)
+        loop.tick(z, z, self.q0, z, self.dt)
+        self.source.reset(self.q0)
+        self.controller.reset()
+        fill_tick_row(np.zeros(len(TICK_COLUMNS)), self._scalars, z, z, z, z, z, z, z, z, z, z)
+
+    def run(self) -> SessionResult:
+        """Run the session to its end (training time, stop request or fault); always closes the recording."""
+        cfg = self.cfg
+        rt = {"sched": "not real time", "affinity": "none"}
+        self.writer.start()
+        try:
+            for dev in self.dev.devices():
+                dev.start()
+            self._warm_up()
+            with frozen_gc():
+                if cfg.session.realtime:
+                    rt = realtime_setup(cfg.session.sched_fifo, cfg.session.cpu)
+                self.writer.event(0.0, "realtime", f"{rt['sched']}; affinity {rt['affinity']}")
+                try:
+                    self.clock.start()
+                    self.sm.to(State.CALIBRATING, 0.0, "session start")
+                    while self._safe_ticks < self.hold_after_n:
+                        self.tick(self.clock.wait())
+                finally:
+                    if cfg.session.realtime:
+                        realtime_restore()
+        finally:
+            for dev in self.dev.devices():
+                dev.stop()
+        return self._finish(rt)
+
+    def _finish(self, rt: dict) -> SessionResult:
+        sup, t = self.supervisor, self.clock.now()
+        stop_ms = (sup.t_safe_s - sup.t_trip_s) * 1e3
+        for fl in self.faults:
+            fl["time_to_safe_stop_ms"] = stop_ms
+        if self.sm.state is not State.FAULT:
+            self.sm.to(State.STOPPED, t, sup.trip_reason or "ended")
+        timing = self.clock.stats()
+        cu = self._compute_us[:min(self._n, len(self._compute_us))]
+        if len(cu):
+            timing["compute_median_us"], timing["compute_p99_us"] = (float(v) for v in np.percentile(cu, [50, 99]))
+            timing["compute_max_us"] = float(cu.max())
+        metrics = {"repetitions": self.reps.count,
+                   "range_reached_deg": ([math.degrees(self.reps.q_min), math.degrees(self.reps.q_max)]
+                                         if math.isfinite(self.reps.q_min) else None),
+                   "lead_time_s": None, "lambda": None, "time_to_safe_stop_ms": stop_ms,
+                   "warnings": describe(sup.warnings_seen, WARNINGS), "force_only": bool(self.loop.force_only),
+                   "force_models": {k: {"coef": m.coef_.tolist(), "r2": m.r2_} for k, m in self.force_models.items()}}
+        state = self.sm.state
+        reason = self.faults[0]["reason"] if self.faults else sup.trip_reason
+        result = SessionResult(state, EXIT_FAULT if state is State.FAULT else EXIT_OK, reason, self.faults, timing,
+                               metrics, rt, list(self.sm.history))
+        self.writer.close({"end_state": state.name.lower(), "reason": reason, "faults": self.faults,
+                           "timing": timing, "metrics": metrics, "realtime": rt,
+                           "transitions": [{"t_s": tr.t_s, "from": tr.src.name.lower(), "to": tr.dst.name.lower(),
+                                            "reason": tr.reason} for tr in self.sm.history]})
+        return result
+
+
+__all__ = ["Session", "SessionResult", "MODES", "TICK_COLUMNS", "FAULTS", "WARNINGS", "streams"]

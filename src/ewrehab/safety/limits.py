@@ -1,0 +1,46 @@
+"""The safety limits, validated (SI inside; ms, deg, µV only in field names that say so)."""
+
+from __future__ import annotations
+
+import math
+
+from pydantic import Field, model_validator
+
+from ..validated import ValidatedModel
+
+Vec3 = tuple[float, float, float]
+
+
+class SafetyLimits(ValidatedModel):
+    """Per-joint limits (elbow, wrist, radioulnar) and the supervisor's reactions.
+
+    ``q_min_rad``/``q_max_rad`` are the soft limits (inside the mechanical ones); the force
+    limits apply to each axis of the handle's force sensor (N). ``stop_ms`` is the safe stop:
+    the torque ramps from its last value to zero in that time while the brakes engage.
+    """
+
+    q_min_rad: Vec3 = (-1.75, -0.70, -0.87)
+    q_max_rad: Vec3 = (0.0, 0.70, 0.87)
+    qd_max_rad_s: tuple[float, float, float] = Field((3.0, 4.0, 4.0))
+    qdd_max_rad_s2: tuple[float, float, float] = Field((300.0, 600.0, 600.0))
+    tau_max_nm: tuple[float, float, float] = Field((25.0, 6.0, 6.0))
+    force_max_n: tuple[float, float, float] = Field((80.0, 80.0, 80.0))
+    force_range_n: float = Field(200.0, gt=0.0, description="rated range of the force sensor, N per axis")
+    input_max_age_ms: float = Field(20.0, gt=0.0, le=1000.0, description="watchdog: older inputs are a fault")
+    overrun_fault_ms: float = Field(20.0, gt=0.0, description="a tick started this late is a fault")
+    emg_saturation_v: float = Field(0.01, gt=0.0, description="amplifier rail: |sEMG| at or above is saturated")
+    emg_pop_factor: float = Field(20.0, gt=1.0, description="|sEMG| beyond this times the calibrated peak is a pop")
+    emg_flat_uv: float = Field(0.1, ge=0.0, description="sample-to-sample change at or below this is flat")
+    emg_flat_ms: float = Field(50.0, gt=0.0, description="flat this long: electrode off")
+    stop_ms: float = Field(20.0, gt=0.0, le=50.0, description="safe stop: torque ramp to zero, brakes on")
+
+    @model_validator(mode="after")
+    def _check(self) -> "SafetyLimits":
+        for j in range(3):
+            if not self.q_min_rad[j] < self.q_max_rad[j]:
+                raise ValueError(f"joint {j}: soft limit q_min_rad must be below q_max_rad")
+        for name in ("qd_max_rad_s", "qdd_max_rad_s2", "tau_max_nm", "force_max_n"):
+            v = getattr(self, name)
+            if not all(x > 0 and math.isfinite(x) for x in v):
+                raise ValueError(f"{name} must be positive, got {v}")
+        return self

@@ -1,0 +1,230 @@
+"""The safety supervisor: on every tick's path, independent of what it guards.
+
+It imports nothing from control, fusion or hardware: it checks plain arrays against
+:class:`~.limits.SafetyLimits`, so it cannot share a bug with the controllers. Per tick the
+runtime calls :meth:`Supervisor.check_inputs` before the control loop and
+:meth:`Supervisor.check_command` after it; the torque written to the drives is always
+``check_command``'s output.
+
+Reactions:
+
+- faults (``F_*`` bits): e-stop, drive fault, a stale input (watchdog), NaN/inf or out-of-range
+  force or joint state, soft position limit, velocity, acceleration, interaction force, a
+  non-finite command, a loop overrun, a recording overflow. Any fault starts the safe stop.
+- warnings (``W_*`` bits): sEMG flat line (electrode off), saturation, pop (far beyond the
+  calibrated range), NaN; these latch ``emg_ok = False`` (the runtime then runs force-only
+  fusion) and the sEMG handed on (``emg_safe``) reads zero from then on, so a bad sample never
+  enters the chain. A dropped sample (no new one this tick, younger than the watchdog) and a
+  command clipped to the torque limit are warnings too.
+- the safe stop: the command ramps linearly from its last value to zero in ``stop_ms`` and the
+  brakes are commanded on (``brake``); ``t_safe_s - t_trip_s`` is the time to safe stop.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from .limits import SafetyLimits
+
+FAULTS = ("e-stop", "drive fault", "stale force", "stale sEMG", "stale joint state", "force not finite",
+          "joint state not finite", "force out of sensor range", "interaction force limit", "soft position limit",
+          "velocity limit", "acceleration limit", "command not finite", "loop overrun", "recording overflow",
+          "external e-stop")
+WARNINGS = ("sEMG flat line (electrode off)", "sEMG saturated", "sEMG pop", "sEMG not finite", "sEMG sample dropped",
+            "force sample dropped", "torque command clipped")
+(F_ESTOP, F_DRIVE, F_STALE_FORCE, F_STALE_EMG, F_STALE_Q, F_NAN_FORCE, F_NAN_Q, F_FORCE_RANGE, F_INTERACTION,
+ F_POS, F_VEL, F_ACC, F_CMD, F_OVERRUN, F_WRITER, F_EXTERNAL) = (1 << i for i in range(len(FAULTS)))
+W_EMG_FLAT, W_EMG_SAT, W_EMG_POP, W_EMG_NAN, W_EMG_DROP, W_FORCE_DROP, W_CLIP = (1 << i for i in range(len(WARNINGS)))
+W_EMG_BAD = W_EMG_FLAT | W_EMG_SAT | W_EMG_POP | W_EMG_NAN
+
+
+def describe(bits: int, names: tuple[str, ...]) -> str:
+    """The names of the set bits, comma-separated."""
+    return ", ".join(n for i, n in enumerate(names) if bits >> i & 1)
+
+
+# parameter vector layout (per-joint blocks of 3, then scalars)
+P_QLO, P_QHI, P_QD, P_QDD, P_TAU, P_F = 0, 3, 6, 9, 12, 15
+P_FRANGE, P_AGE, P_SAT, P_POP, P_FLAT, P_FLATN, P_DT, P_ALPHA = range(18, 26)
+N_PAR = 26
+# state: filtered acceleration (3), previous qd (3), then per sEMG channel: previous value, flat count
+S_QDD, S_QDP, S_PRIMED = 0, 3, 6
+N_ST0 = 7
+
+
+@njit(cache=True, nogil=True)
+def input_check_tick(par, st, emg_prev, emg_flat, now, emg, emg_t, emg_new, f, f_t, f_new, q, qd, q_t,
+                     drive_fault, estop):
+    """One tick's input checks; returns (fault bits, warning bits). ``st``, ``emg_prev`` and
+    ``emg_flat`` are the supervisor's state, updated in place."""
+    fault = 0
+    warn = 0
+    if estop:
+        fault |= 1 << 0
+    if drive_fault:
+        fault |= 1 << 1
+    age = par[P_AGE]
+    if not now - f_t <= age:
+        fault |= 1 << 2
+    elif not f_new:
+        warn |= 1 << 5
+    if not now - emg_t <= age:
+        fault |= 1 << 3
+    elif not emg_new:
+        warn |= 1 << 4
+    if not now - q_t <= age:
+        fault |= 1 << 4
+    for i in range(3):
+        if not math.isfinite(f[i]):
+            fault |= 1 << 5
+        elif abs(f[i]) > par[P_FRANGE]:
+            fault |= 1 << 7
+        elif abs(f[i]) > par[P_F + i]:
+            fault |= 1 << 8
+        if not (math.isfinite(q[i]) and math.isfinite(qd[i])):
+            fault |= 1 << 6
+            continue
+        if q[i] < par[P_QLO + i] or q[i] > par[P_QHI + i]:
+            fault |= 1 << 9
+        if abs(qd[i]) > par[P_QD + i]:
+            fault |= 1 << 10
+        if st[S_PRIMED] > 0.0:
+            a = (qd[i] - st[S_QDP + i]) / par[P_DT]
+            st[S_QDD + i] += par[P_ALPHA] * (a - st[S_QDD + i])
+            if abs(st[S_QDD + i]) > par[P_QDD + i]:
+                fault |= 1 << 11
+        st[S_QDP + i] = qd[i]
+    st[S_PRIMED] = 1.0
+    if emg_new:
+        for c in range(emg.shape[0]):
+            x = emg[c]
+            if not math.isfinite(x):
+                warn |= 1 << 3
+                continue
+            ax = abs(x)
+            if ax >= par[P_SAT]:
+                warn |= 1 << 1
+            elif ax > par[P_POP]:
+                warn |= 1 << 2
+            if abs(x - emg_prev[c]) <= par[P_FLAT]:
+                emg_flat[c] += 1.0
+                if emg_flat[c] >= par[P_FLATN]:
+                    warn |= 1 << 0
+            else:
+                emg_flat[c] = 0.0
+            emg_prev[c] = x
+    return fault, warn
+
+
+class Supervisor:
+    """The safety supervisor for one session at control period ``dt_s`` with ``n_emg`` sEMG channels.
+
+    After :meth:`check_inputs`: ``faults`` / ``warnings`` (bits of this tick), ``emg_ok`` and
+    ``emg_safe`` (the sEMG to hand on, (n_emg,) V). After :meth:`check_command`: the torque to
+    write (its return value). ``tripped`` once a safe stop began (a fault or :meth:`begin_stop`),
+    ``safe`` once the torque reached zero; ``trip_faults``, ``t_trip_s``, ``t_safe_s`` describe
+    it. :meth:`set_emg_peak` sets the calibrated sEMG peak (V) that defines a pop.
+    """
+
+    def __init__(self, limits: SafetyLimits, dt_s: float, n_emg: int = 3) -> None:
+        self.limits = limits
+        self.dt_s = dt_s
+        p = np.zeros(N_PAR)
+        p[P_QLO:P_QLO + 3], p[P_QHI:P_QHI + 3] = limits.q_min_rad, limits.q_max_rad
+        p[P_QD:P_QD + 3], p[P_QDD:P_QDD + 3] = limits.qd_max_rad_s, limits.qdd_max_rad_s2
+        p[P_TAU:P_TAU + 3], p[P_F:P_F + 3] = limits.tau_max_nm, limits.force_max_n
+        p[P_FRANGE], p[P_AGE], p[P_SAT] = limits.force_range_n, limits.input_max_age_ms * 1e-3, limits.emg_saturation_v
+        p[P_POP] = limits.emg_saturation_v
+        p[P_FLAT], p[P_FLATN] = limits.emg_flat_uv * 1e-6, max(1.0, round(limits.emg_flat_ms * 1e-3 / dt_s))
+        p[P_DT] = dt_s
+        p[P_ALPHA] = dt_s / (dt_s + 0.005)  # 5 ms low-pass on the finite-difference acceleration
+        self._par = p
+        self._tau_max = np.asarray(limits.tau_max_nm, dtype=np.float64)
+        self._neg_tau_max = -self._tau_max
+        self.n_emg = n_emg
+        self._st = np.zeros(N_ST0)
+        self._emg_prev = np.full(n_emg, np.nan)
+        self._emg_flat = np.zeros(n_emg)
+        self.emg_safe = np.zeros(n_emg)
+        self._out = np.zeros(3)
+        self._last = np.zeros(3)
+        self._from = np.zeros(3)
+        self.faults = self.warnings = 0
+        self.warnings_seen = 0
+        self.emg_ok = True
+        self.tripped = self.safe = False
+        self.trip_faults = 0
+        self.trip_reason = ""
+        self.t_trip_s = self.t_safe_s = math.nan
+
+    def set_emg_peak(self, peak_v: float) -> None:
+        """Calibrated sEMG peak |V|: beyond ``emg_pop_factor`` times it (and below saturation) is a pop."""
+        if peak_v > 0 and math.isfinite(peak_v):
+            self._par[P_POP] = min(self.limits.emg_pop_factor * peak_v, self.limits.emg_saturation_v)
+
+    def check_inputs(self, now: float, emg: np.ndarray, emg_t: float, emg_new: bool, f: np.ndarray, f_t: float,
+                     f_new: bool, q: np.ndarray, qd: np.ndarray, q_t: float, drive_fault: bool, estop: bool,
+                     extra_faults: int = 0) -> int:
+        """Check one tick's inputs at time ``now`` (s; ``*_t`` their acquisition times, ``*_new``
+        whether a new sample arrived). ``extra_faults``: fault bits found by the runtime
+        (overrun, recording overflow, external e-stop). Returns the fault bits; a fault trips
+        the safe stop."""
+        fault, warn = input_check_tick(self._par, self._st, self._emg_prev, self._emg_flat, now, emg, emg_t, emg_new,
+                                       f, f_t, f_new, q, qd, q_t, drive_fault, estop)
+        fault |= extra_faults
+        if warn & W_EMG_BAD:
+            self.emg_ok = False
+        if self.emg_ok:
+            self.emg_safe[:] = emg
+        else:
+            self.emg_safe[:] = 0.0
+        self.faults, self.warnings = fault, warn
+        self.warnings_seen |= warn
+        if fault and not self.tripped:
+            self._trip(now, fault, describe(fault, FAULTS))
+        return fault
+
+    def _trip(self, now: float, faults: int, reason: str) -> None:
+        self.tripped = True
+        self.trip_faults = faults
+        self.trip_reason = reason
+        self.t_trip_s = now
+        self._from[:] = self._last
+
+    def begin_stop(self, now: float, reason: str) -> None:
+        """A safe stop that is not a fault (end of session, Ctrl-C, SIGTERM)."""
+        if not self.tripped:
+            self._trip(now, 0, reason)
+
+    @property
+    def brake(self) -> bool:
+        """The brakes should be engaged (from the start of a safe stop on)."""
+        return self.tripped
+
+    def check_command(self, now: float, tau: np.ndarray | None) -> np.ndarray:
+        """The torque to write (3,) N*m: ``tau`` clipped to the torque limits, or the safe-stop
+        ramp once tripped (``tau`` may then be None). A non-finite command trips the stop."""
+        out = self._out
+        if not self.tripped:
+            if not (math.isfinite(tau[0]) and math.isfinite(tau[1]) and math.isfinite(tau[2])):
+                self.faults |= F_CMD
+                self._trip(now, F_CMD, describe(F_CMD, FAULTS))
+            else:
+                np.clip(tau, self._neg_tau_max, self._tau_max, out=out)
+                if out[0] != tau[0] or out[1] != tau[1] or out[2] != tau[2]:
+                    self.warnings |= W_CLIP
+                    self.warnings_seen |= W_CLIP
+        if self.tripped:
+            k = 1.0 - (now - self.t_trip_s) / (self.limits.stop_ms * 1e-3)
+            if k <= 0.0:
+                out[:] = 0.0
+                if not self.safe:
+                    self.safe = True
+                    self.t_safe_s = now
+            else:
+                np.multiply(self._from, k, out=out)
+        self._last[:] = out
+        return out

@@ -336,6 +336,11 @@ def reproduce(
     out.print(f"report: {index}")
 
 
+from .cli_runtime import register as _register_runtime  # noqa: E402  (needs app and user_errors)
+
+_register_runtime(app, user_errors)
+
+
 def main() -> None:
     """Console entry point."""
     app()

@@ -103,11 +103,12 @@ class CompliantLoop:
 
     ``force_only`` (set between ticks, e.g. by the runtime when the safety supervisor declares
     the sEMG unusable) drives the interaction torque from the measured force instead of the
-    fused one: force-only fusion, K = 1.
+    fused one: force-only fusion, K = 1. ``q0`` (rad, default zeros) is the pose the
+    constructor resets to.
     """
 
     def __init__(self, chain: IntentionChain, reference: ReferenceSource, controller: Controller,
-                 joint_channels: dict[int, int], deadband_n: float = 2.0) -> None:
+                 joint_channels: dict[int, int], deadband_n: float = 2.0, q0: np.ndarray | None = None) -> None:
         self.chain = chain
         self.reference = reference
         self.controller = controller
@@ -124,7 +125,7 @@ class CompliantLoop:
         self._gather = np.ascontiguousarray(np.stack(
             [joints, self._fused.start + chans, self._lever.start + chans, self._meas.start + chans], axis=1),
             dtype=np.int64)
-        self.reset(np.zeros(3))
+        self.reset(np.zeros(3) if q0 is None else q0)
 
     def reset(self, q0: np.ndarray) -> None:
         """Rest at ``q0`` (rad): chain, reference and controller restarted."""

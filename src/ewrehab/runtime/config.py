@@ -87,8 +87,8 @@ class LimitsSection(ValidatedModel):
     velocity_rad_s: Vec3 = (3.0, 4.0, 4.0)
     acceleration_rad_s2: Vec3 = (300.0, 600.0, 600.0)
     torque_nm: Vec3 = (25.0, 6.0, 6.0)
-    force_n: Vec3 = (80.0, 80.0, 80.0)
-    force_range_n: float = 200.0
+    interaction_nm: Vec3 = (15.0, 5.0, 5.0)
+    force_range_n: float = 500.0
     input_max_age_ms: float = 20.0
     overrun_fault_ms: float = 20.0
     emg_saturation_mv: float = 10.0
@@ -133,7 +133,7 @@ class RunConfig(ValidatedModel):
         try:
             return SafetyLimits(
                 q_min_rad=tuple(r[:, 0] - m), q_max_rad=tuple(r[:, 1] + m), qd_max_rad_s=lim.velocity_rad_s,
-                qdd_max_rad_s2=lim.acceleration_rad_s2, tau_max_nm=lim.torque_nm, force_max_n=lim.force_n,
+                qdd_max_rad_s2=lim.acceleration_rad_s2, tau_max_nm=lim.torque_nm, interaction_max_nm=lim.interaction_nm,
                 force_range_n=lim.force_range_n, input_max_age_ms=lim.input_max_age_ms,
                 overrun_fault_ms=lim.overrun_fault_ms, emg_saturation_v=lim.emg_saturation_mv * 1e-3,
                 emg_pop_factor=lim.emg_pop_factor, emg_flat_uv=lim.emg_flat_uv, emg_flat_ms=lim.emg_flat_ms,
@@ -225,7 +225,7 @@ _COMMENTS = {
     "limits.velocity_rad_s": "per joint, rad/s",
     "limits.acceleration_rad_s2": "per joint, rad/s^2",
     "limits.torque_nm": "motor torque command limit per joint, N m (commands are clipped)",
-    "limits.force_n": "interaction force limit per sensor axis, N",
+    "limits.interaction_nm": "interaction torque limit per joint from the handle force, N m",
     "limits.force_range_n": "the force sensor's rated range per axis, N",
     "limits.input_max_age_ms": "watchdog: an input older than this is a fault, ms",
     "limits.overrun_fault_ms": "a tick starting this late is a fault, ms",

@@ -38,6 +38,7 @@ from ..plant.dynamics import PlantParams, nominal_model
 from ..safety.supervisor import (F_EXTERNAL, F_OVERRUN, F_WRITER, FAULTS, W_CLIP, WARNINGS, Supervisor,
                                  describe)
 from ..sensing.emg_force import QuadraticForceModel
+from ..sensing.force_torque import ForceTorqueConverter, pack_params
 from ..storage.session_file import SessionWriter, StreamSpec
 from .clock import TickClock, frozen_gc, realtime_restore, realtime_setup
 from .config import RunConfig
@@ -163,7 +164,8 @@ class Session:
         self.robot = SimRobot(s.joint, self.q0, self.clock.now, seed=cfg.backend.seed, plant_params=self.plant_params,
                               faults=faults)
         self.dev = self.robot.backend
-        self.supervisor = Supervisor(cfg.safety_limits(), self.dt, self.dev.emg.n_channels)
+        self.supervisor = Supervisor(cfg.safety_limits(), self.dt, pack_params(self.plant_params.geometry),
+                                     self.dev.emg.n_channels)
         self.controller = _controller(cfg, self.plant_params)
         self.chain_config = ChainConfig(fs_hz=s.rate_hz, gain=cfg.gains.fusion_gain, min_duration_ms=20.0)
         self.geometry = self.plant_params.geometry
@@ -220,7 +222,7 @@ class Session:
         return self.admittance
 
     def _loop(self, chain: IntentionChain) -> CompliantLoop:
-        return CompliantLoop(chain, self.source, self.controller, {self.j: self.j}, self.cfg.gains.deadband_n)
+        return CompliantLoop(chain, self.source, self.controller, {self.j: self.j}, self.cfg.gains.deadband_n, self.q0)
 
     # -- requests (any thread, signal handlers) -----------------------------------------------
 
@@ -255,6 +257,8 @@ class Session:
             rest = (self._cal_emg[:rest_n].copy(), self._cal_f[:rest_n].copy(), self._cal_q.copy())
             self._rest = rest
             self._cal_chain = robot_chain(self.chain_config, self.geometry).fit_rest(*rest)
+            bias = ForceTorqueConverter(self.geometry).tare(rest[1], rest[2]).bias_
+            self.supervisor.set_force_params(pack_params(self.geometry, bias))
             self._meas = self._cal_chain.layout["f_measured"]
         if i >= rest_n and i - rest_n < contr_n:
             k = i - rest_n

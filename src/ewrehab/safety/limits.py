@@ -14,8 +14,9 @@ Vec3 = tuple[float, float, float]
 class SafetyLimits(ValidatedModel):
     """Per-joint limits (elbow, wrist, radioulnar) and the supervisor's reactions.
 
-    ``q_min_rad``/``q_max_rad`` are the soft limits (inside the mechanical ones); the force
-    limits apply to each axis of the handle's force sensor (N). ``stop_ms`` is the safe stop:
+    ``q_min_rad``/``q_max_rad`` are the soft limits (inside the mechanical ones);
+    ``interaction_max_nm`` bounds the interaction torque per joint that the handle force implies
+    (N*m), ``force_range_n`` the raw sensor reading per axis (its rated range, N). ``stop_ms`` is the safe stop:
     the torque ramps from its last value to zero in that time while the brakes engage.
     """
 
@@ -24,8 +25,8 @@ class SafetyLimits(ValidatedModel):
     qd_max_rad_s: tuple[float, float, float] = Field((3.0, 4.0, 4.0))
     qdd_max_rad_s2: tuple[float, float, float] = Field((300.0, 600.0, 600.0))
     tau_max_nm: tuple[float, float, float] = Field((25.0, 6.0, 6.0))
-    force_max_n: tuple[float, float, float] = Field((80.0, 80.0, 80.0))
-    force_range_n: float = Field(200.0, gt=0.0, description="rated range of the force sensor, N per axis")
+    interaction_max_nm: tuple[float, float, float] = Field((15.0, 5.0, 5.0))
+    force_range_n: float = Field(500.0, gt=0.0, description="rated range of the force sensor, N per axis")
     input_max_age_ms: float = Field(20.0, gt=0.0, le=1000.0, description="watchdog: older inputs are a fault")
     overrun_fault_ms: float = Field(20.0, gt=0.0, description="a tick started this late is a fault")
     emg_saturation_v: float = Field(0.01, gt=0.0, description="amplifier rail: |sEMG| at or above is saturated")
@@ -39,7 +40,7 @@ class SafetyLimits(ValidatedModel):
         for j in range(3):
             if not self.q_min_rad[j] < self.q_max_rad[j]:
                 raise ValueError(f"joint {j}: soft limit q_min_rad must be below q_max_rad")
-        for name in ("qd_max_rad_s", "qdd_max_rad_s2", "tau_max_nm", "force_max_n"):
+        for name in ("qd_max_rad_s", "qdd_max_rad_s2", "tau_max_nm", "interaction_max_nm"):
             v = getattr(self, name)
             if not all(x > 0 and math.isfinite(x) for x in v):
                 raise ValueError(f"{name} must be positive, got {v}")

@@ -1,7 +1,10 @@
 """The safety supervisor: on every tick's path, independent of what it guards.
 
 It imports nothing from control, fusion or hardware: it checks plain arrays against
-:class:`~.limits.SafetyLimits`, so it cannot share a bug with the controllers. Per tick the
+:class:`~.limits.SafetyLimits`, so it cannot share a bug with the controllers. The interaction
+torque per joint comes from the raw sensor force through the sensing layer's Eqs 1-13 kernel
+(:func:`~ewrehab.sensing.force_torque.force_torque_tick`) with the supervisor's own parameter
+vector and tare; the sensor's rated-range check does not depend on it. Per tick the
 runtime calls :meth:`Supervisor.check_inputs` before the control loop and
 :meth:`Supervisor.check_command` after it; the torque written to the drives is always
 ``check_command``'s output.
@@ -27,10 +30,11 @@ import math
 import numpy as np
 from numba import njit
 
+from ..sensing.force_torque import force_torque_tick
 from .limits import SafetyLimits
 
 FAULTS = ("e-stop", "drive fault", "stale force", "stale sEMG", "stale joint state", "force not finite",
-          "joint state not finite", "force out of sensor range", "interaction force limit", "soft position limit",
+          "joint state not finite", "force out of sensor range", "interaction torque limit", "soft position limit",
           "velocity limit", "acceleration limit", "command not finite", "loop overrun", "recording overflow",
           "external e-stop")
 WARNINGS = ("sEMG flat line (electrode off)", "sEMG saturated", "sEMG pop", "sEMG not finite", "sEMG sample dropped",
@@ -56,8 +60,8 @@ N_ST0 = 7
 
 
 @njit(cache=True, nogil=True)
-def input_check_tick(par, st, emg_prev, emg_flat, now, emg, emg_t, emg_new, f, f_t, f_new, q, qd, q_t,
-                     drive_fault, estop):
+def input_check_tick(par, ft_par, tau_int, st, emg_prev, emg_flat, now, emg, emg_t, emg_new, f, f_t, f_new, q, qd,
+                     q_t, drive_fault, estop):
     """One tick's input checks; returns (fault bits, warning bits). ``st``, ``emg_prev`` and
     ``emg_flat`` are the supervisor's state, updated in place."""
     fault = 0
@@ -77,13 +81,21 @@ def input_check_tick(par, st, emg_prev, emg_flat, now, emg, emg_t, emg_new, f, f
         warn |= 1 << 4
     if not now - q_t <= age:
         fault |= 1 << 4
+    f_ok = True
     for i in range(3):
         if not math.isfinite(f[i]):
             fault |= 1 << 5
+            f_ok = False
         elif abs(f[i]) > par[P_FRANGE]:
             fault |= 1 << 7
-        elif abs(f[i]) > par[P_F + i]:
-            fault |= 1 << 8
+        if not (math.isfinite(q[i]) and math.isfinite(qd[i])):
+            f_ok = False
+    if f_ok:
+        force_torque_tick(ft_par, f, q, tau_int)
+        for i in range(3):
+            if abs(tau_int[i]) > par[P_F + i]:
+                fault |= 1 << 8
+    for i in range(3):
         if not (math.isfinite(q[i]) and math.isfinite(qd[i])):
             fault |= 1 << 6
             continue
@@ -120,7 +132,8 @@ def input_check_tick(par, st, emg_prev, emg_flat, now, emg, emg_t, emg_new, f, f
 
 
 class Supervisor:
-    """The safety supervisor for one session at control period ``dt_s`` with ``n_emg`` sEMG channels.
+    """The safety supervisor for one session at control period ``dt_s`` with ``n_emg`` sEMG
+    channels; ``ft_params`` the handle's packed force-torque parameters (geometry, tare bias).
 
     After :meth:`check_inputs`: ``faults`` / ``warnings`` (bits of this tick), ``emg_ok`` and
     ``emg_safe`` (the sEMG to hand on, (n_emg,) V). After :meth:`check_command`: the torque to
@@ -129,19 +142,21 @@ class Supervisor:
     it. :meth:`set_emg_peak` sets the calibrated sEMG peak (V) that defines a pop.
     """
 
-    def __init__(self, limits: SafetyLimits, dt_s: float, n_emg: int = 3) -> None:
+    def __init__(self, limits: SafetyLimits, dt_s: float, ft_params: np.ndarray, n_emg: int = 3) -> None:
         self.limits = limits
         self.dt_s = dt_s
         p = np.zeros(N_PAR)
         p[P_QLO:P_QLO + 3], p[P_QHI:P_QHI + 3] = limits.q_min_rad, limits.q_max_rad
         p[P_QD:P_QD + 3], p[P_QDD:P_QDD + 3] = limits.qd_max_rad_s, limits.qdd_max_rad_s2
-        p[P_TAU:P_TAU + 3], p[P_F:P_F + 3] = limits.tau_max_nm, limits.force_max_n
+        p[P_TAU:P_TAU + 3], p[P_F:P_F + 3] = limits.tau_max_nm, limits.interaction_max_nm
         p[P_FRANGE], p[P_AGE], p[P_SAT] = limits.force_range_n, limits.input_max_age_ms * 1e-3, limits.emg_saturation_v
         p[P_POP] = limits.emg_saturation_v
         p[P_FLAT], p[P_FLATN] = limits.emg_flat_uv * 1e-6, max(1.0, round(limits.emg_flat_ms * 1e-3 / dt_s))
         p[P_DT] = dt_s
         p[P_ALPHA] = dt_s / (dt_s + 0.005)  # 5 ms low-pass on the finite-difference acceleration
         self._par = p
+        self._ft = np.array(ft_params, dtype=np.float64)
+        self.tau_interaction = np.zeros(3)
         self._tau_max = np.asarray(limits.tau_max_nm, dtype=np.float64)
         self._neg_tau_max = -self._tau_max
         self.n_emg = n_emg
@@ -160,6 +175,10 @@ class Supervisor:
         self.trip_reason = ""
         self.t_trip_s = self.t_safe_s = math.nan
 
+    def set_force_params(self, ft_params: np.ndarray) -> None:
+        """New force-torque parameters (``sensing.force_torque.pack_params``: geometry and tare bias)."""
+        self._ft[:] = ft_params
+
     def set_emg_peak(self, peak_v: float) -> None:
         """Calibrated sEMG peak |V|: beyond ``emg_pop_factor`` times it (and below saturation) is a pop."""
         if peak_v > 0 and math.isfinite(peak_v):
@@ -172,7 +191,7 @@ class Supervisor:
         whether a new sample arrived). ``extra_faults``: fault bits found by the runtime
         (overrun, recording overflow, external e-stop). Returns the fault bits; a fault trips
         the safe stop."""
-        fault, warn = input_check_tick(self._par, self._st, self._emg_prev, self._emg_flat, now, emg, emg_t, emg_new,
+        fault, warn = input_check_tick(self._par, self._ft, self.tau_interaction, self._st, self._emg_prev, self._emg_flat, now, emg, emg_t, emg_new,
                                        f, f_t, f_new, q, qd, q_t, drive_fault, estop)
         fault |= extra_faults
         if warn & W_EMG_BAD:

@@ -1,0 +1,202 @@
+"""Command line of the runtime: ``ewrehab run`` and ``ewrehab config init``.
+
+``run`` builds the configuration (file, then flags), records into the data folder, indexes the
+session, and shows a live view (rich, ~10 Hz) in a separate process that reads the tick's
+lock-free snapshot over shared memory, so rendering never holds the loop's interpreter lock.
+Keys in the view: ``e`` or space = e-stop, ``p`` = pause / resume. Ctrl-C and SIGTERM end the
+session through a safe stop. Exit codes: 0 ended normally, 2 bad input or configuration,
+3 ended in a safety fault.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import multiprocessing as mp
+import os
+import signal
+import sys
+import time
+from datetime import datetime, timezone
+from multiprocessing import shared_memory
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+from rich.console import Console
+
+from .errors import UserInputError
+from .runtime.config import RunConfig, default_toml, load_config, with_overrides
+from .runtime.snapshot import FIELDS, IDX, NBYTES, Snapshot
+
+config_app = typer.Typer(add_completion=False, no_args_is_help=True, help="Session configuration files.")
+
+
+def _view_main(shm_name: str) -> None:
+    """The live view (own process): render the snapshot at ~10 Hz; keys e/space = e-stop, p = pause."""
+    import numpy as np
+    import select
+    import termios
+    import tty
+
+    from rich.live import Live
+    from rich.table import Table
+
+    from .runtime.session import MODES
+    from .runtime.state import State
+    from .safety.supervisor import FAULTS, WARNINGS, describe
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C belongs to the session
+    shm = shared_memory.SharedMemory(name=shm_name)
+    snap = Snapshot(shm.buf)
+    v = np.zeros(len(FIELDS))
+    keys, old = None, None
+    with contextlib.suppress(OSError):
+        keys = open("/dev/tty", "rb", buffering=0)
+        old = termios.tcgetattr(keys)
+        tty.setcbreak(keys)
+
+    def table() -> Table:
+        g = {k: v[i] for k, i in IDX.items()}
+        t = Table(title="ewrehab session  (e/space: e-stop, p: pause, Ctrl-C: stop)", show_header=False)
+        st = State(int(g["state"])).name.lower()
+        t.add_row("state", f"{st}   mode {MODES[int(g['mode'])]}   t {g['t_s']:7.2f} / {g['duration_s']:g} s train")
+        t.add_row("force / fused", f"{g['force_n']:+7.2f} N / {g['fused_n']:+7.2f} N"
+                  + ("   (force only)" if g["force_only"] else ""))
+        t.add_row("joint / target", f"{g['q_deg']:+7.2f} deg / {g['q_ref_deg']:+7.2f} deg")
+        t.add_row("repetitions", f"{int(g['repetitions'])}")
+        t.add_row("loop", f"period error {g['period_err_us']:7.1f} us   overruns {int(g['overruns'])}   "
+                  f"compute {g['compute_us']:6.1f} us")
+        faults = describe(int(g["faults"]), FAULTS) or "none"
+        stop = "" if math.isnan(g["time_to_stop_ms"]) else f"   safe stop in {g['time_to_stop_ms']:.1f} ms"
+        t.add_row("faults", faults + stop)
+        t.add_row("warnings", describe(int(g["warnings"]), WARNINGS) or "none")
+        return t
+
+    try:
+        with Live(table(), refresh_per_second=10, transient=False) as live:
+            while True:
+                if keys is not None:
+                    r, _, _ = select.select([keys], [], [], 0.1)
+                    if r:
+                        ch = keys.read(1)
+                        if ch in (b"e", b"E", b" "):
+                            snap.request_estop()
+                        elif ch in (b"p", b"P"):
+                            snap.a[IDX["pause_request"]] = 1.0 - snap.a[IDX["pause_request"]]
+                else:
+                    time.sleep(0.1)
+                snap.read(v)
+                live.update(table())
+                if v[IDX["state"]] >= float(State.STOPPED):
+                    break
+    finally:
+        if old is not None:
+            termios.tcsetattr(keys, termios.TCSADRAIN, old)
+        del snap
+        shm.close()
+
+
+def _summary(console: Console, result, folder: Path, session_id: str) -> None:
+    tm = result.timing
+    console.print(f"session {session_id}: {result.state.name.lower()} ({result.reason})", highlight=False)
+    console.print(f"  recorded in {folder}", highlight=False)
+    console.print(f"  period error median {tm['median_us']:.1f} us, p99 {tm['p99_us']:.1f} us, "
+                  f"p99.9 {tm['p999_us']:.1f} us, max {tm['max_us']:.1f} us; overruns {tm['overruns']} "
+                  f"of {tm['ticks']} ticks; compute p99 {tm.get('compute_p99_us', float('nan')):.1f} us", highlight=False)
+    console.print(f"  scheduling: {result.realtime['sched']}; affinity {result.realtime['affinity']}", highlight=False)
+    m = result.metrics
+    console.print(f"  repetitions {m['repetitions']}, range reached {m['range_reached_deg']} deg, "
+                  f"time to safe stop {m['time_to_safe_stop_ms']:.1f} ms", highlight=False)
+    for f in result.faults:
+        console.print(f"  fault at {f['t_s']:.3f} s: {f['reason']}; safe stop in {f['time_to_safe_stop_ms']:.1f} ms",
+                      highlight=False)
+
+
+def run(
+    config: Annotated[Optional[Path], typer.Option("--config", help="TOML configuration (ewrehab config init)")] = None,
+    mode: Annotated[Optional[str], typer.Option(help="passive | active-assist | active | resistive")] = None,
+    joint: Annotated[Optional[str], typer.Option(help="elbow | wrist | radioulnar")] = None,
+    duration: Annotated[Optional[float], typer.Option(help="training time, s")] = None,
+    realtime: Annotated[Optional[str], typer.Option(help="on | off (as fast as possible)")] = None,
+    rate: Annotated[Optional[float], typer.Option(help="control rate, Hz")] = None,
+    patient: Annotated[Optional[str], typer.Option(help="pseudonymous patient id")] = None,
+    seed: Annotated[Optional[int], typer.Option(help="seed of the simulated subject")] = None,
+    data_dir: Annotated[Optional[Path], typer.Option("--data-dir", help="data folder")] = None,
+    quiet: Annotated[bool, typer.Option("--quiet", help="no live view")] = False,
+) -> None:
+    """Run one training session on the configured backend (default: the embedded simulation)."""
+    from .runtime.session import Session
+    from .storage.index import SessionIndex
+    from .storage.paths import data_dir as resolve_data_dir, new_session_id
+
+    if realtime not in (None, "on", "off"):
+        raise UserInputError(f"--realtime must be on or off, got {realtime!r}")
+    cfg = load_config(config) if config is not None else RunConfig()
+    cfg = with_overrides(cfg, {"session.mode": mode, "session.joint": joint, "session.duration_s": duration,
+                               "session.realtime": None if realtime is None else realtime == "on",
+                               "session.rate_hz": rate, "session.patient_id": patient, "backend.seed": seed})
+    root = resolve_data_dir(data_dir if data_dir is not None else (Path(cfg.session.data_dir)
+                                                                    if cfg.session.data_dir else None))
+    now = datetime.now(timezone.utc)
+    sid = new_session_id(now)
+    folder = root / "sessions" / sid
+    console = Console()
+    live = not quiet and sys.stdout.isatty()
+    shm = view = None
+    snapshot = None
+    if live:
+        shm = shared_memory.SharedMemory(create=True, size=NBYTES)
+        snapshot = Snapshot(shm.buf)
+    session = Session(cfg, folder, snapshot=snapshot, meta={"session_id": sid, "patient_id": cfg.session.patient_id})
+    index = SessionIndex(root / "index.sqlite")
+    index.begin(session_id=sid, patient_id=cfg.session.patient_id, joint=cfg.session.joint, mode=cfg.session.mode,
+                config=cfg.model_dump(mode="json"), folder=folder, started_at=now.timestamp())
+    handlers = {s: signal.signal(s, lambda n, _f: session.request_stop(signal.Signals(n).name))
+                for s in (signal.SIGINT, signal.SIGTERM)}
+    result = None
+    try:
+        if live:
+            view = mp.get_context("spawn").Process(target=_view_main, args=(shm.name,), daemon=True)
+            view.start()
+        result = session.run()
+    finally:
+        for s, h in handlers.items():
+            signal.signal(s, h)
+        end_state = result.state.name.lower() if result is not None else "error"
+        index.end(sid, end_state=end_state, ended_at=time.time(),
+                  metrics={} if result is None else {**result.metrics, "timing": result.timing})
+        if view is not None:
+            a = snapshot.begin()
+            a[IDX["state"]] = float(result.state) if result is not None else 6.0
+            snapshot.commit()
+            view.join(timeout=2.0)
+            if view.is_alive():
+                view.terminate()
+        if shm is not None:
+            del snapshot
+            shm.close()
+            shm.unlink()
+    _summary(console, result, folder, sid)
+    if result.exit_code:
+        raise typer.Exit(result.exit_code)
+
+
+def config_init(
+    out: Annotated[Path, typer.Argument(help="where to write the configuration")] = Path("ewrehab.toml"),
+    force: Annotated[bool, typer.Option("--force", help="replace an existing file")] = False,
+) -> None:
+    """Write the default configuration, every field commented."""
+    if out.exists() and not force:
+        raise UserInputError(f"{out} exists (use --force to replace it)")
+    tmp = out.with_name(out.name + ".tmp")
+    tmp.write_text(default_toml(), encoding="utf-8")
+    os.replace(tmp, out)
+    Console().print(f"wrote {out}", highlight=False)
+
+
+def register(app: typer.Typer, user_errors) -> None:
+    """Add ``run`` and ``config init`` to the main app (errors through ``user_errors``: exit 2)."""
+    app.command("run")(user_errors(run))
+    config_app.command("init")(user_errors(config_init))
+    app.add_typer(config_app, name="config")

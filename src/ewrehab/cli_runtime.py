@@ -128,7 +128,7 @@ def run(
     """Run one training session on the configured backend (default: the embedded simulation)."""
     from .runtime.session import Session
     from .storage.index import SessionIndex
-    from .storage.paths import data_dir as resolve_data_dir, new_session_id
+    from .storage.paths import data_dir as resolve_data_dir, index_path, new_session_id, session_folder
 
     if realtime not in (None, "on", "off"):
         raise UserInputError(f"--realtime must be on or off, got {realtime!r}")
@@ -140,7 +140,7 @@ def run(
                                                                     if cfg.session.data_dir else None))
     now = datetime.now(timezone.utc)
     sid = new_session_id(now)
-    folder = root / "sessions" / sid
+    folder = session_folder(root, sid)
     console = Console()
     live = not quiet and sys.stdout.isatty()
     shm = view = None
@@ -149,7 +149,7 @@ def run(
         shm = shared_memory.SharedMemory(create=True, size=NBYTES)
         snapshot = Snapshot(shm.buf)
     session = Session(cfg, folder, snapshot=snapshot, meta={"session_id": sid, "patient_id": cfg.session.patient_id})
-    index = SessionIndex(root / "index.sqlite")
+    index = SessionIndex(index_path(root))
     index.begin(session_id=sid, patient_id=cfg.session.patient_id, joint=cfg.session.joint, mode=cfg.session.mode,
                 config=cfg.model_dump(mode="json"), folder=folder, started_at=now.timestamp())
     handlers = {s: signal.signal(s, lambda n, _f: session.request_stop(signal.Signals(n).name))

@@ -60,7 +60,7 @@ class RangeSection(ValidatedModel):
 
 
 class CalibrationSection(ValidatedModel):
-    rest_s: float = Field(1.0, ge=0.2, le=10.0)
+    rest_s: float = Field(1.0, ge=0.7, le=10.0)  # the segment thresholds need 0.45 s after the filter start-up
     force_model_contractions: int = Field(3, ge=0, le=20)
 
 

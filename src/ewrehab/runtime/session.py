@@ -16,6 +16,7 @@ and controller objects.
 from __future__ import annotations
 
 import math
+import sys
 import threading
 import time
 from collections.abc import Sequence
@@ -57,6 +58,9 @@ TICK_UNITS = ("s", "us", "", "", "", "", "us") + tuple(u for u in ("rad", "rad/s
                                                                      "N*m", "N*m", "N", "N") for _ in JOINTS)
 N_SCALARS = 7
 EXIT_OK, EXIT_FAULT = 0, 3
+#: While a real-time session runs, another thread (the writer, the calibration fit) holds the
+#: interpreter lock at most this long before the loop can take it back (Python's default: 5 ms).
+SWITCH_INTERVAL_S = 2e-4
 
 
 @njit(cache=True, nogil=True)
@@ -441,22 +445,41 @@ class Session:
             for dev in self.dev.devices():
                 dev.start()
             self._warm_up()
+            switch = sys.getswitchinterval()
             with frozen_gc():
                 if cfg.session.realtime:
                     rt = realtime_setup(cfg.session.sched_fifo, cfg.session.cpu)
+                    sys.setswitchinterval(SWITCH_INTERVAL_S)
                 self.writer.event(0.0, "realtime", f"{rt['sched']}; affinity {rt['affinity']}")
                 try:
                     self.clock.start()
                     self.sm.to(State.CALIBRATING, 0.0, "session start")
                     while self._safe_ticks < self.hold_after_n:
                         self.tick(self.clock.wait())
+                except BaseException as e:
+                    self._abort(e)
+                    raise
                 finally:
                     if cfg.session.realtime:
                         realtime_restore()
+                        sys.setswitchinterval(switch)
         finally:
             for dev in self.dev.devices():
                 dev.stop()
         return self._finish(rt)
+
+    def _abort(self, exc: BaseException) -> None:
+        """An error inside the loop: brakes on, zero torque, and the recording closed with the error."""
+        t = self.clock.now()
+        try:
+            self.dev.drives.brake(True)
+            self.dev.drives.write(self._zero3)
+        finally:
+            reason = f"error: {type(exc).__name__}: {' '.join(str(exc).split())}"
+            self.writer.event(t, "error", reason)
+            self.writer.close({"end_state": "error", "reason": reason, "timing": self.clock.stats(),
+                               "transitions": [{"t_s": tr.t_s, "from": tr.src.name.lower(), "to": tr.dst.name.lower(),
+                                                "reason": tr.reason} for tr in self.sm.history]})
 
     def _finish(self, rt: dict) -> SessionResult:
         sup, t = self.supervisor, self.clock.now()

@@ -131,7 +131,7 @@ class AssistedRepetitions:
         self.move_s, self.detect_s = move_s, detect_ms * 1e-3
         self.ref = Reference(np.zeros(3), np.zeros(3), np.zeros(3))
         self._move = _Move()
-        self.reset(np.zeros(3))
+        self.reset(admittance.state.q)
 
     def reset(self, q0: np.ndarray) -> None:
         self.admittance.reset(q0)

@@ -11,10 +11,10 @@ from __future__ import annotations
 import math
 import tomllib
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
 
 import numpy as np
-from pydantic import BaseModel, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from ..errors import UserInputError
 from ..joints import JOINTS
@@ -23,10 +23,17 @@ from ..validated import ValidatedModel
 
 Mode = Literal["passive", "active-assist", "active", "resistive"]
 Vec3 = tuple[float, float, float]
+PosVec3 = tuple[Annotated[float, Field(gt=0.0)], Annotated[float, Field(gt=0.0)], Annotated[float, Field(gt=0.0)]]
 Range = tuple[float, float]
 
 
-class SessionSection(ValidatedModel):
+class _Section(BaseModel):
+    """A section of the file: validated as part of :class:`RunConfig` (so errors name ``section.field``)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
+
+
+class SessionSection(_Section):
     mode: Mode = "active"
     joint: Literal["elbow", "wrist", "radioulnar"] = "elbow"
     duration_s: float = Field(60.0, gt=0.0, le=4 * 3600.0)
@@ -38,14 +45,14 @@ class SessionSection(ValidatedModel):
     cpu: int = Field(-1, ge=-1)
 
 
-class BackendSection(ValidatedModel):
+class BackendSection(_Section):
     robot: Literal["sim"] = "sim"
     emg: Literal["sim"] = "sim"
     force: Literal["sim"] = "sim"
     seed: int = Field(0, ge=0)
 
 
-class RangeSection(ValidatedModel):
+class RangeSection(_Section):
     elbow_deg: Range = (-80.0, -45.0)
     wrist_deg: Range = (-20.0, 20.0)
     radioulnar_deg: Range = (-30.0, 30.0)
@@ -59,12 +66,12 @@ class RangeSection(ValidatedModel):
         return self
 
 
-class CalibrationSection(ValidatedModel):
+class CalibrationSection(_Section):
     rest_s: float = Field(1.0, ge=0.7, le=10.0)  # the segment thresholds need 0.45 s after the filter start-up
     force_model_contractions: int = Field(3, ge=0, le=20)
 
 
-class GainsSection(ValidatedModel):
+class GainsSection(_Section):
     controller: Literal["pd", "de-smc"] = "pd"
     kp: Vec3 = (180.0, 9.0, 4.5)
     kd: Vec3 = (12.0, 0.6, 0.3)
@@ -74,7 +81,7 @@ class GainsSection(ValidatedModel):
     deadband_n: float = Field(2.0, ge=0.0, le=20.0)
 
 
-class ModesSection(ValidatedModel):
+class ModesSection(_Section):
     passive_move_s: float = Field(2.0, gt=0.2, le=30.0)
     passive_pause_s: float = Field(0.5, ge=0.0, le=30.0)
     assist_move_s: float = Field(1.0, gt=0.2, le=30.0)
@@ -82,20 +89,20 @@ class ModesSection(ValidatedModel):
     resist_nm: Vec3 = (1.0, 0.2, 0.1)
 
 
-class LimitsSection(ValidatedModel):
+class LimitsSection(_Section):
     soft_margin_deg: float = Field(10.0, ge=0.0, le=45.0)
-    velocity_rad_s: Vec3 = (3.0, 4.0, 4.0)
-    acceleration_rad_s2: Vec3 = (300.0, 600.0, 600.0)
-    torque_nm: Vec3 = (25.0, 6.0, 6.0)
-    interaction_nm: Vec3 = (15.0, 5.0, 5.0)
-    force_range_n: float = 500.0
-    input_max_age_ms: float = 20.0
-    overrun_fault_ms: float = 20.0
-    emg_saturation_mv: float = 10.0
-    emg_pop_factor: float = 20.0
-    emg_flat_uv: float = 0.1
-    emg_flat_ms: float = 50.0
-    stop_ms: float = 20.0
+    velocity_rad_s: PosVec3 = (3.0, 4.0, 4.0)
+    acceleration_rad_s2: PosVec3 = (300.0, 600.0, 600.0)
+    torque_nm: PosVec3 = (25.0, 6.0, 6.0)
+    interaction_nm: PosVec3 = (15.0, 5.0, 5.0)
+    force_range_n: float = Field(500.0, gt=0.0)
+    input_max_age_ms: float = Field(20.0, gt=0.0, le=1000.0)
+    overrun_fault_ms: float = Field(50.0, gt=0.0)
+    emg_saturation_mv: float = Field(10.0, gt=0.0)
+    emg_pop_factor: float = Field(20.0, gt=1.0)
+    emg_flat_uv: float = Field(0.1, ge=0.0)
+    emg_flat_ms: float = Field(50.0, gt=0.0)
+    stop_ms: float = Field(20.0, gt=0.0, le=50.0)
 
 
 class RunConfig(ValidatedModel):
@@ -228,7 +235,7 @@ _COMMENTS = {
     "limits.interaction_nm": "interaction torque limit per joint from the handle force, N m",
     "limits.force_range_n": "the force sensor's rated range per axis, N",
     "limits.input_max_age_ms": "watchdog: an input older than this is a fault, ms",
-    "limits.overrun_fault_ms": "a tick starting this late is a fault, ms",
+    "limits.overrun_fault_ms": "a tick starting this late is a fault, ms (hypervisor stalls reach tens of ms)",
     "limits.emg_saturation_mv": "sEMG amplifier rail, mV",
     "limits.emg_pop_factor": "sEMG beyond this times its calibrated peak is an electrode pop",
     "limits.emg_flat_uv": "sEMG changing by at most this per sample is flat, uV",

@@ -28,7 +28,7 @@ class SafetyLimits(ValidatedModel):
     interaction_max_nm: tuple[float, float, float] = Field((15.0, 5.0, 5.0))
     force_range_n: float = Field(500.0, gt=0.0, description="rated range of the force sensor, N per axis")
     input_max_age_ms: float = Field(20.0, gt=0.0, le=1000.0, description="watchdog: older inputs are a fault")
-    overrun_fault_ms: float = Field(20.0, gt=0.0, description="a tick started this late is a fault")
+    overrun_fault_ms: float = Field(50.0, gt=0.0, description="a tick started this late is a fault")
     emg_saturation_v: float = Field(0.01, gt=0.0, description="amplifier rail: |sEMG| at or above is saturated")
     emg_pop_factor: float = Field(20.0, gt=1.0, description="|sEMG| beyond this times the calibrated peak is a pop")
     emg_flat_uv: float = Field(0.1, ge=0.0, description="sample-to-sample change at or below this is flat")

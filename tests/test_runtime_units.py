@@ -18,8 +18,9 @@ from ewrehab.runtime.config import RunConfig, default_toml, load_config, with_ov
 from ewrehab.runtime.snapshot import IDX, Snapshot
 from ewrehab.runtime.state import SessionStateMachine, State
 from ewrehab.safety.limits import SafetyLimits
-from ewrehab.safety.supervisor import (F_ACC, F_DRIVE, F_ESTOP, F_INTERACTION, F_NAN_Q, F_POS, F_STALE_EMG, F_VEL,
-                                       W_EMG_FLAT, W_EMG_POP, W_EMG_SAT, Supervisor)
+from ewrehab.safety.codes import (F_ACC, F_DRIVE, F_ESTOP, F_INTERACTION, F_NAN_Q, F_POS, F_STALE_EMG, F_VEL,
+                                  W_EMG_FLAT, W_EMG_POP, W_EMG_SAT)
+from ewrehab.safety.supervisor import Supervisor
 from ewrehab.sensing.force_torque import pack_params
 
 runner = CliRunner()

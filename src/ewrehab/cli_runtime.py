@@ -10,8 +10,6 @@ session through a safe stop. Exit codes: 0 ended normally, 2 bad input or config
 
 from __future__ import annotations
 
-import contextlib
-import math
 import multiprocessing as mp
 import os
 import signal
@@ -27,74 +25,11 @@ from rich.console import Console
 
 from .errors import UserInputError
 from .runtime.config import RunConfig, default_toml, load_config, with_overrides
-from .runtime.snapshot import FIELDS, IDX, NBYTES, Snapshot
+from .console_view import view_main
+from .runtime.snapshot import IDX, NBYTES, Snapshot
 
+VIEW_START_S = 10.0
 config_app = typer.Typer(add_completion=False, no_args_is_help=True, help="Session configuration files.")
-
-
-def _view_main(shm_name: str) -> None:
-    """The live view (own process): render the snapshot at ~10 Hz; keys e/space = e-stop, p = pause."""
-    import numpy as np
-    import select
-    import termios
-    import tty
-
-    from rich.live import Live
-    from rich.table import Table
-
-    from .runtime.session import MODES
-    from .runtime.state import State
-    from .safety.supervisor import FAULTS, WARNINGS, describe
-
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C belongs to the session
-    shm = shared_memory.SharedMemory(name=shm_name)
-    snap = Snapshot(shm.buf)
-    v = np.zeros(len(FIELDS))
-    keys, old = None, None
-    with contextlib.suppress(OSError):
-        keys = open("/dev/tty", "rb", buffering=0)
-        old = termios.tcgetattr(keys)
-        tty.setcbreak(keys)
-
-    def table() -> Table:
-        g = {k: v[i] for k, i in IDX.items()}
-        t = Table(title="ewrehab session  (e/space: e-stop, p: pause, Ctrl-C: stop)", show_header=False)
-        st = State(int(g["state"])).name.lower()
-        t.add_row("state", f"{st}   mode {MODES[int(g['mode'])]}   t {g['t_s']:7.2f} / {g['duration_s']:g} s train")
-        t.add_row("force / fused", f"{g['force_n']:+7.2f} N / {g['fused_n']:+7.2f} N"
-                  + ("   (force only)" if g["force_only"] else ""))
-        t.add_row("joint / target", f"{g['q_deg']:+7.2f} deg / {g['q_ref_deg']:+7.2f} deg")
-        t.add_row("repetitions", f"{int(g['repetitions'])}")
-        t.add_row("loop", f"period error {g['period_err_us']:7.1f} us   overruns {int(g['overruns'])}   "
-                  f"compute {g['compute_us']:6.1f} us")
-        faults = describe(int(g["faults"]), FAULTS) or "none"
-        stop = "" if math.isnan(g["time_to_stop_ms"]) else f"   safe stop in {g['time_to_stop_ms']:.1f} ms"
-        t.add_row("faults", faults + stop)
-        t.add_row("warnings", describe(int(g["warnings"]), WARNINGS) or "none")
-        return t
-
-    try:
-        with Live(table(), refresh_per_second=10, transient=False) as live:
-            while True:
-                if keys is not None:
-                    r, _, _ = select.select([keys], [], [], 0.1)
-                    if r:
-                        ch = keys.read(1)
-                        if ch in (b"e", b"E", b" "):
-                            snap.request_estop()
-                        elif ch in (b"p", b"P"):
-                            snap.a[IDX["pause_request"]] = 1.0 - snap.a[IDX["pause_request"]]
-                else:
-                    time.sleep(0.1)
-                snap.read(v)
-                live.update(table())
-                if v[IDX["state"]] >= float(State.STOPPED):
-                    break
-    finally:
-        if old is not None:
-            termios.tcsetattr(keys, termios.TCSADRAIN, old)
-        del snap
-        shm.close()
 
 
 def _summary(console: Console, result, folder: Path, session_id: str) -> None:
@@ -157,8 +92,11 @@ def run(
     result = None
     try:
         if live:
-            view = mp.get_context("spawn").Process(target=_view_main, args=(shm.name,), daemon=True)
+            view = mp.get_context("spawn").Process(target=view_main, args=(shm.name,), daemon=True)
             view.start()
+            t_wait = time.monotonic() + VIEW_START_S  # let it finish starting before the clock does
+            while snapshot.a[IDX["view_ready"]] == 0.0 and view.is_alive() and time.monotonic() < t_wait:
+                time.sleep(0.02)
         result = session.run()
     finally:
         for s, h in handlers.items():

@@ -36,17 +36,16 @@ from ..hardware.base import DRIVE_OK
 from ..hardware.sim import SimFault, SimRobot
 from ..joints import JOINTS
 from ..plant.dynamics import PlantParams, nominal_model
-from ..safety.supervisor import (F_EXTERNAL, F_OVERRUN, F_WRITER, FAULTS, W_CLIP, WARNINGS, Supervisor,
-                                 describe)
+from ..safety.codes import F_EXTERNAL, F_OVERRUN, F_WRITER, W_CLIP, WARNINGS, describe
+from ..safety.supervisor import Supervisor
 from ..sensing.emg_force import QuadraticForceModel
 from ..sensing.force_torque import ForceTorqueConverter, pack_params
 from ..storage.session_file import SessionWriter, StreamSpec
 from .clock import TickClock, frozen_gc, realtime_restore, realtime_setup
 from .config import RunConfig
-from .snapshot import IDX, Snapshot
+from .snapshot import IDX, MODES, Snapshot
 from .state import SessionStateMachine, State, Transition
 
-MODES = ("passive", "active-assist", "active", "resistive")
 EMG_NAMES = ("biceps", "pronator_teres", "supinator")
 TICK_COLUMNS = (("t_s", "late_us", "state", "faults", "warnings", "force_only", "compute_us")
                 + tuple(f"{k}_{j}_{u}" for k, u in (("q", "rad"), ("qd", "rad_s"), ("q_ref", "rad"),
@@ -61,6 +60,7 @@ EXIT_OK, EXIT_FAULT = 0, 3
 #: While a real-time session runs, another thread (the writer, the calibration fit) holds the
 #: interpreter lock at most this long before the loop can take it back (Python's default: 5 ms).
 SWITCH_INTERVAL_S = 2e-4
+LOOP_PRIORITY, WORKER_PRIORITY = 50, 10  # SCHED_FIFO priorities of the loop and of the threads it starts
 
 
 @njit(cache=True, nogil=True)
@@ -270,7 +270,7 @@ class Session:
             self._cal_emg[k] = emg
             self._cal_f[k] = out[self._meas]
         if i == rest_n + contr_n and self._fit_thread is None:
-            self._fit_thread = threading.Thread(target=self._fit, name="ewrehab-calibration-fit", daemon=True)
+            self._fit_thread = threading.Thread(target=self._fit_worker, name="ewrehab-calibration-fit", daemon=True)
             self._fit_thread.start()
             if not self.cfg.session.realtime:
                 self._fit_thread.join()  # as fast as possible: deterministic, nothing to keep in time
@@ -281,6 +281,11 @@ class Session:
                 f"{k} R2 {m.r2_:.2f}" for k, m in self.force_models.items()) or "no sEMG force model"))
             self.sm.to(State.TRAINING, t, f"{self.cfg.session.mode} training of the {self.cfg.session.joint}")
             self._k_state = -1  # the tick's increment makes the first training tick 0
+
+    def _fit_worker(self) -> None:
+        if self.cfg.session.realtime:
+            realtime_setup(self.cfg.session.sched_fifo, -1, WORKER_PRIORITY)
+        self._fit()
 
     def _fit(self) -> None:
         """Fit the sEMG force models on the guided contractions (off the tick path) and build the loop."""
@@ -440,6 +445,11 @@ class Session:
         """Run the session to its end (training time, stop request or fault); always closes the recording."""
         cfg = self.cfg
         rt = {"sched": "not real time", "affinity": "none"}
+        if cfg.session.realtime:
+            # threads inherit the policy of the thread that starts them: the writer's (and the
+            # calibration fit's) get SCHED_FIFO below the loop's, so a busy machine cannot starve a
+            # thread that holds the interpreter lock the loop waits for
+            realtime_setup(cfg.session.sched_fifo, -1, WORKER_PRIORITY)
         self.writer.start()
         try:
             for dev in self.dev.devices():
@@ -448,7 +458,7 @@ class Session:
             switch = sys.getswitchinterval()
             with frozen_gc():
                 if cfg.session.realtime:
-                    rt = realtime_setup(cfg.session.sched_fifo, cfg.session.cpu)
+                    rt = realtime_setup(cfg.session.sched_fifo, cfg.session.cpu, LOOP_PRIORITY)
                     sys.setswitchinterval(SWITCH_INTERVAL_S)
                 self.writer.event(0.0, "realtime", f"{rt['sched']}; affinity {rt['affinity']}")
                 try:
@@ -510,4 +520,4 @@ class Session:
         return result
 
 
-__all__ = ["Session", "SessionResult", "MODES", "TICK_COLUMNS", "FAULTS", "WARNINGS", "streams"]
+__all__ = ["Session", "SessionResult", "TICK_COLUMNS", "streams"]

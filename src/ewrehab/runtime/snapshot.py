@@ -2,7 +2,7 @@
 
 The tick writes with :meth:`Snapshot.publish`; a reader (another thread or process, over shared
 memory) copies with :meth:`Snapshot.read`, retrying while a write is in progress. The reader's
-only writes are the e-stop and pause requests (their own slots). Fields are named in :data:`FIELDS`; SI units
+only writes are the e-stop and pause requests and its ready flag (their own slots). Fields are named in :data:`FIELDS`; SI units
 except where the name says otherwise.
 """
 
@@ -10,9 +10,10 @@ from __future__ import annotations
 
 import numpy as np
 
-FIELDS = ("seq", "estop_request", "pause_request", "t_s", "state", "mode", "joint", "force_n", "fused_n", "q_deg", "q_ref_deg",
+FIELDS = ("seq", "estop_request", "pause_request", "view_ready", "t_s", "state", "mode", "joint", "force_n", "fused_n", "q_deg", "q_ref_deg",
           "repetitions", "period_err_us", "p99_us", "overruns", "compute_us", "faults", "warnings", "force_only",
           "time_to_stop_ms", "duration_s")
+MODES = ("passive", "active-assist", "active", "resistive")  # the "mode" field is an index into this
 IDX = {name: i for i, name in enumerate(FIELDS)}
 N_FIELDS = len(FIELDS)
 NBYTES = 8 * N_FIELDS

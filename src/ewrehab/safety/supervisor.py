@@ -11,7 +11,7 @@ runtime calls :meth:`Supervisor.check_inputs` before the control loop and
 
 Reactions:
 
-- faults (``F_*`` bits): e-stop, drive fault, a stale input (watchdog), NaN/inf or out-of-range
+- faults (``F_*`` bits of :mod:`.codes`): e-stop, drive fault, a stale input (watchdog), NaN/inf or out-of-range
   force or joint state, soft position limit, velocity, acceleration, interaction force, a
   non-finite command, a loop overrun, a recording overflow. Any fault starts the safe stop.
 - warnings (``W_*`` bits): sEMG flat line (electrode off), saturation, pop (far beyond the
@@ -31,24 +31,8 @@ import numpy as np
 from numba import njit
 
 from ..sensing.force_torque import force_torque_tick
+from .codes import F_CMD, FAULTS, W_CLIP, W_EMG_BAD, describe
 from .limits import SafetyLimits
-
-FAULTS = ("e-stop", "drive fault", "stale force", "stale sEMG", "stale joint state", "force not finite",
-          "joint state not finite", "force out of sensor range", "interaction torque limit", "soft position limit",
-          "velocity limit", "acceleration limit", "command not finite", "loop overrun", "recording overflow",
-          "external e-stop")
-WARNINGS = ("sEMG flat line (electrode off)", "sEMG saturated", "sEMG pop", "sEMG not finite", "sEMG sample dropped",
-            "force sample dropped", "torque command clipped")
-(F_ESTOP, F_DRIVE, F_STALE_FORCE, F_STALE_EMG, F_STALE_Q, F_NAN_FORCE, F_NAN_Q, F_FORCE_RANGE, F_INTERACTION,
- F_POS, F_VEL, F_ACC, F_CMD, F_OVERRUN, F_WRITER, F_EXTERNAL) = (1 << i for i in range(len(FAULTS)))
-W_EMG_FLAT, W_EMG_SAT, W_EMG_POP, W_EMG_NAN, W_EMG_DROP, W_FORCE_DROP, W_CLIP = (1 << i for i in range(len(WARNINGS)))
-W_EMG_BAD = W_EMG_FLAT | W_EMG_SAT | W_EMG_POP | W_EMG_NAN
-
-
-def describe(bits: int, names: tuple[str, ...]) -> str:
-    """The names of the set bits, comma-separated."""
-    return ", ".join(n for i, n in enumerate(names) if bits >> i & 1)
-
 
 # parameter vector layout (per-joint blocks of 3, then scalars)
 P_QLO, P_QHI, P_QD, P_QDD, P_TAU, P_F = 0, 3, 6, 9, 12, 15

@@ -88,6 +88,8 @@ class SimRobot:
 
     def active(self, kind: str) -> SimFault | None:
         """The injected fault of ``kind`` active now, if any."""
+        if not self.faults:
+            return None
         t = self.plant.t
         for f in self.faults:
             if f.kind == kind and f.t_s <= t + 1e-12 and (

@@ -47,15 +47,15 @@ from .snapshot import IDX, MODES, Snapshot
 from .state import SessionStateMachine, State, Transition
 
 EMG_NAMES = ("biceps", "pronator_teres", "supinator")
-TICK_COLUMNS = (("t_s", "late_us", "state", "faults", "warnings", "force_only", "compute_us")
+TICK_COLUMNS = (("t_s", "late_us", "state", "faults", "warnings", "force_only", "compute_us", "tick_us")
                 + tuple(f"{k}_{j}_{u}" for k, u in (("q", "rad"), ("qd", "rad_s"), ("q_ref", "rad"),
                                                     ("qd_ref", "rad_s"), ("tau_ctrl", "nm"), ("tau_cmd", "nm"),
                                                     ("tau_applied", "nm"), ("tau_h", "nm"), ("fused", "n"),
                                                     ("measured", "n"))
                         for j in JOINTS))
-TICK_UNITS = ("s", "us", "", "", "", "", "us") + tuple(u for u in ("rad", "rad/s", "rad", "rad/s", "N*m", "N*m",
+TICK_UNITS = ("s", "us", "", "", "", "", "us", "us") + tuple(u for u in ("rad", "rad/s", "rad", "rad/s", "N*m", "N*m",
                                                                      "N*m", "N*m", "N", "N") for _ in JOINTS)
-N_SCALARS = 7
+N_SCALARS = 8
 EXIT_OK, EXIT_FAULT = 0, 3
 #: While a real-time session runs, another thread (the writer, the calibration fit) holds the
 #: interpreter lock at most this long before the loop can take it back (Python's default: 5 ms).
@@ -355,6 +355,7 @@ class Session:
             tau = self.controller.update(self._js, self._hold, self.dt)
         self._k_state += 1
         cmd = sup.check_command(t, tau)
+        c1 = time.perf_counter()
         if sup.tripped and not self._trip_handled:
             self._trip_handled = True
             self._on_trip(t, d.fault if d.status != DRIVE_OK else "")
@@ -369,7 +370,8 @@ class Session:
         sc = self._scalars
         sc[0], sc[1], sc[2], sc[3], sc[4], sc[5] = (t, self.clock.late_s * 1e6, float(self.sm.state), sup.faults,
                                                     sup.warnings, lp.force_only)
-        sc[6] = (time.perf_counter() - c0) * 1e6
+        sc[6] = (c1 - c0) * 1e6
+        sc[7] = (time.perf_counter() - c0) * 1e6
         if self._n < len(self._compute_us):
             self._compute_us[self._n] = sc[6]
         fill_tick_row(self._tick_buf.next_row(), sc, d.q, d.qd, ref.q, ref.qd, self._tau_ctrl, cmd, d.tau,

@@ -115,6 +115,24 @@ def input_check_tick(par, ft_par, tau_int, st, emg_prev, emg_flat, now, emg, emg
     return fault, warn
 
 
+@njit(cache=True, nogil=True)
+def command_check_tick(tau, tau_max, out):
+    """``out`` = ``tau`` clipped to +-``tau_max``; returns 0 (as given), 1 (clipped) or 2 (not finite)."""
+    code = 0
+    for j in range(3):
+        x = tau[j]
+        if not math.isfinite(x):
+            return 2
+        if x > tau_max[j]:
+            x = tau_max[j]
+            code = 1
+        elif x < -tau_max[j]:
+            x = -tau_max[j]
+            code = 1
+        out[j] = x
+    return code
+
+
 class Supervisor:
     """The safety supervisor for one session at control period ``dt_s`` with ``n_emg`` sEMG
     channels; ``ft_params`` the handle's packed force-torque parameters (geometry, tare bias).
@@ -142,7 +160,6 @@ class Supervisor:
         self._ft = np.array(ft_params, dtype=np.float64)
         self.tau_interaction = np.zeros(3)
         self._tau_max = np.asarray(limits.tau_max_nm, dtype=np.float64)
-        self._neg_tau_max = -self._tau_max
         self.n_emg = n_emg
         self._st = np.zeros(N_ST0)
         self._emg_prev = np.full(n_emg, np.nan)
@@ -212,14 +229,13 @@ class Supervisor:
         ramp once tripped (``tau`` may then be None). A non-finite command trips the stop."""
         out = self._out
         if not self.tripped:
-            if not (math.isfinite(tau[0]) and math.isfinite(tau[1]) and math.isfinite(tau[2])):
+            code = command_check_tick(tau, self._tau_max, out)
+            if code == 2:
                 self.faults |= F_CMD
                 self._trip(now, F_CMD, describe(F_CMD, FAULTS))
-            else:
-                np.clip(tau, self._neg_tau_max, self._tau_max, out=out)
-                if out[0] != tau[0] or out[1] != tau[1] or out[2] != tau[2]:
-                    self.warnings |= W_CLIP
-                    self.warnings_seen |= W_CLIP
+            elif code == 1:
+                self.warnings |= W_CLIP
+                self.warnings_seen |= W_CLIP
         if self.tripped:
             k = 1.0 - (now - self.t_trip_s) / (self.limits.stop_ms * 1e-3)
             if k <= 0.0:

@@ -177,7 +177,7 @@ def fuse(
     from .experiments.metrics import evaluate_fusion, segments_from_events
     from .fusion.chain import FusedChannel, IntentionChain
     from .fusion.intention import detect_intention
-    from .io.recordings import load_recording
+    from .storage.export import load_recording_or_session as load_recording  # a file, or a recorded session
     from .sensing.emg_force import QuadraticForceModel
 
     model = QuadraticForceModel.load(model_path)
@@ -339,3 +339,8 @@ def reproduce(
 def main() -> None:
     """Console entry point."""
     app()
+
+
+from .cli_sessions import sessions_app  # noqa: E402  (it uses user_errors above)
+
+app.add_typer(sessions_app, name="sessions")

@@ -25,10 +25,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from ..errors import UserInputError
-from .paths import check_session_id
+from .paths import META, check_session_id, session_folder
 
 SCHEMA_VERSION = 1
 RUNNING = "running"
@@ -94,13 +92,13 @@ class PatientRow:
 def _json(obj: Any) -> str:
     """Strict JSON; NaN and inf (e.g. λ where undefined) become null."""
     def clean(v):
-        if isinstance(v, np.generic):
-            v = v.item()
+        if hasattr(v, "tolist"):  # numpy scalars and arrays, without importing numpy here
+            v = v.tolist()
         if isinstance(v, float) and not math.isfinite(v):
             return None
         if isinstance(v, dict):
             return {str(k): clean(x) for k, x in v.items()}
-        if isinstance(v, (list, tuple, np.ndarray)):
+        if isinstance(v, (list, tuple)):
             return [clean(x) for x in v]
         if isinstance(v, Path):
             return str(v)
@@ -112,7 +110,9 @@ def _json(obj: Any) -> str:
 
 
 def _rating(name: str, v: Any) -> int:
-    if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or not 0 <= v <= RATING_MAX:
+    if hasattr(v, "dtype") and v.dtype.kind in "iu":  # a numpy integer
+        v = v.item()
+    if isinstance(v, bool) or not isinstance(v, int) or not 0 <= v <= RATING_MAX:
         raise UserInputError(f"{name} must be an integer from 0 to {RATING_MAX}, got {v!r}")
     return int(v)
 
@@ -242,3 +242,24 @@ class SessionIndex:
                           folder if folder.is_absolute() else self.path.parent / folder, r[6], r[7], r[8],
                           None if r[9] is None else json.loads(r[9]), *r[10:14])
 
+
+
+def locate_session(ref: str, root: Path, index: SessionIndex | None) -> Path:
+    """The folder of a session given as its folder or its id (looked up in ``index``, else
+    under ``root/sessions``); anything else is a UserInputError."""
+    p = Path(ref)
+    if (p / META).is_file():
+        return p
+    if p.is_dir():
+        raise UserInputError(f"{p} is not a session folder (no {META})")
+    sid = check_session_id(str(ref))
+    folder = session_folder(root, sid)
+    if index is not None:
+        try:
+            folder = index.get(sid).folder
+        except UserInputError:
+            if not (folder / META).is_file():
+                raise
+    if not (folder / META).is_file():
+        raise UserInputError(f"session {ref} has no files at {folder}")
+    return folder

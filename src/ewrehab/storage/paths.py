@@ -2,7 +2,8 @@
 
 The data folder is ``--data-dir``, else ``$EWREHAB_DATA``, else the XDG user data folder
 (``$XDG_DATA_HOME/ewrehab``, falling back to ``~/.local/share/ewrehab``). It holds
-``index.sqlite`` (the session index) and ``sessions/<id>/`` (one session file folder each).
+``index.sqlite`` (the session index) and ``sessions/<id>/`` (one session folder each:
+``meta.json``, ``<stream>.arrows`` per stream and ``events.arrows``).
 """
 
 from __future__ import annotations
@@ -18,6 +19,8 @@ from ..errors import UserInputError
 ENV_VAR = "EWREHAB_DATA"
 INDEX_FILE = "index.sqlite"
 SESSIONS = "sessions"
+META = "meta.json"  # in a session folder, beside one <stream>.arrows file per stream and events.arrows
+SUFFIX = ".arrows"
 _SESSION_ID = re.compile(r"^\d{8}T\d{6}Z-[0-9a-f]{4}$")
 
 

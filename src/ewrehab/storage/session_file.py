@@ -31,11 +31,10 @@ import numpy as np
 import pyarrow as pa
 
 from ..errors import UserInputError
+from .paths import META, SUFFIX
 
 FORMAT = "ewrehab-session/1"
-META = "meta.json"
 EVENTS = "events"
-SUFFIX = ".arrows"
 _EOS = b"\xff\xff\xff\xff\x00\x00\x00\x00"  # Arrow IPC end-of-stream marker, written by a clean close
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_-]*$")
 _RESERVED = ("format", "streams", "complete", "end", "storage")

@@ -25,6 +25,7 @@ case "$cmd" in
   bench)
     "$VENV/bin/python" -m pip install -q -e ".[test,dev]"
     "$VENV/bin/python" bench/sensing.py "$@"
+    "$VENV/bin/python" bench/storage.py
     exec "$VENV/bin/python" bench/control.py "$@"
     ;;
   *)

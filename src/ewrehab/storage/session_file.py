@@ -3,7 +3,8 @@
 A session is a folder: ``meta.json`` (written atomically at start and at close), one Arrow IPC
 *stream* file per signal (``<name>.arrows``, float64 columns, the first ``t_s``) and
 ``events.arrows`` (``t_s``, ``kind``, ``detail``). The producer (the tick) fills rows of
-preallocated blocks in place and hands whole blocks to a bounded queue; a background thread
+preallocated blocks in place and hands whole blocks to a bounded queue; a background thread,
+woken by each hand-over (so it runs while the tick sleeps) and at least every ``flush_s / 4``,
 writes each block as one record batch straight to the OS (unbuffered files), so a block is on
 disk once written and survives ``kill -9``; ``fsync`` every ``fsync_s`` guards against power
 loss. A stream file cut inside its last batch still reads up to that batch.
@@ -156,6 +157,7 @@ class StreamBuffer:
             else:
                 cur.n = n
                 self._writer._ready.append(cur)
+                self._writer._wake.set()  # the writer runs now, while the tick sleeps
                 self.handed_rows += n
         try:
             self._cur = self._free.pop()
@@ -234,6 +236,7 @@ class SessionWriter:
             for s in streams
         }
         self._stop = threading.Event()
+        self._wake = threading.Event()
         self._thread: threading.Thread | None = None
         self._files: list[pa.NativeFile] = []
         self._ipc: dict[str, pa.ipc.RecordBatchStreamWriter] = {}
@@ -317,6 +320,7 @@ class SessionWriter:
             if b._i:
                 b._handover()
         self._stop.set()
+        self._wake.set()
         self._thread.join()
         doc = self._meta_doc(complete=self.error is None)
         doc["end"] = dict(end_meta or {})
@@ -345,7 +349,7 @@ class SessionWriter:
     # ------------------------------------------------------------ writer thread
 
     def _run(self) -> None:
-        cycle = self.flush_s / 4
+        cycle = self.flush_s / 4  # a wake-up at the latest; a handed-over block wakes it at once
         last_sync = time.monotonic()
         try:
             while True:
@@ -358,7 +362,8 @@ class SessionWriter:
                     last_sync = now
                 if stopping:
                     break
-                self._stop.wait(cycle)
+                self._wake.wait(cycle)
+                self._wake.clear()
             for w in self._ipc.values():
                 w.close()  # writes the end-of-stream marker
             for f in self._files:

@@ -341,6 +341,6 @@ def main() -> None:
     app()
 
 
-from .cli_sessions import sessions_app  # noqa: E402  (it uses user_errors above)
+from .cli_sessions import register as _register_sessions  # noqa: E402
 
-app.add_typer(sessions_app, name="sessions")
+_register_sessions(app, user_errors)

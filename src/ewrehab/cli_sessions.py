@@ -11,12 +11,13 @@ from typing import Annotated, Optional
 
 import typer
 
-from .cli import _print_json, err, user_errors
+from rich.console import Console
+
 from .errors import UserInputError
-from .storage.index import RUNNING, SessionIndex, SessionRow, locate_session
+from .storage.index import RUNNING, SessionIndex, SessionRow, json_text, locate_session
 from .storage.paths import SUFFIX, data_dir, index_path
 
-sessions_app = typer.Typer(no_args_is_help=True, help="Recorded sessions: list, show, rate, export.")
+err = Console(stderr=True)
 DataDir = Annotated[Optional[Path], typer.Option("--data-dir", help="data folder (default: $EWREHAB_DATA, "
                                                                     "else $XDG_DATA_HOME/ewrehab)")]
 SessionId = Annotated[str, typer.Argument(metavar="ID", help="session id (or a session folder)")]
@@ -46,8 +47,6 @@ def _state(row: SessionRow, now: float) -> str:
     return RUNNING if now - newest <= STALE_S else "interrupted"
 
 
-@sessions_app.command("list")
-@user_errors
 def list_sessions(data: DataDir = None,
                   as_json: Annotated[bool, typer.Option("--json", help="print one JSON array")] = False) -> None:
     """One session a line: id, patient, joint, mode, start (UTC), state."""
@@ -55,15 +54,13 @@ def list_sessions(data: DataDir = None,
     rows = index.list() if index is not None else []
     now = time.time()
     if as_json:
-        _print_json([{"id": r.session_id, "patient": r.patient_id, "joint": r.joint, "mode": r.mode,
-                      "start": _when(r.started_at), "state": _state(r, now)} for r in rows])
+        typer.echo(json_text([{"id": r.session_id, "patient": r.patient_id, "joint": r.joint, "mode": r.mode,
+                      "start": _when(r.started_at), "state": _state(r, now)} for r in rows]))
         return
     for r in rows:
         typer.echo(f"{r.session_id}  {r.patient_id}  {r.joint}  {r.mode}  {_when(r.started_at)}  {_state(r, now)}")
 
 
-@sessions_app.command()
-@user_errors
 def show(session_id: SessionId, data: DataDir = None,
          as_json: Annotated[bool, typer.Option("--json", help="print one JSON object")] = False) -> None:
     """The index entry, the rating and what the session file holds."""
@@ -92,7 +89,7 @@ def show(session_id: SessionId, data: DataDir = None,
                  {"comfort": row.comfort, "resistance": row.resistance, "fatigue": row.fatigue,
                   "rated": _when(row.rated_at)}}
     if as_json:
-        _print_json(info)
+        typer.echo(json_text(info))
         return
     for k in ("id", "patient", "joint", "mode", "state", "start", "ended", "folder"):
         if k in info:
@@ -118,8 +115,6 @@ def _score(text: str) -> int | str:
     return int(text) if re.fullmatch(r"[+-]?\d+", text.strip()) else text
 
 
-@sessions_app.command()
-@user_errors
 def rate(session_id: Annotated[str, typer.Argument(metavar="ID", help="session id")],
          comfort: Annotated[str, typer.Option(metavar="0-10", help="comfort, 0 (none) to 10")],
          resistance: Annotated[str, typer.Option(metavar="0-10", help="perceived resistance, 0 (none) to 10")],
@@ -134,8 +129,6 @@ def rate(session_id: Annotated[str, typer.Argument(metavar="ID", help="session i
     typer.echo(f"{session_id}: " + ", ".join(f"{k} {v}" for k, v in scores.items()))
 
 
-@sessions_app.command()
-@user_errors
 def export(session_id: SessionId,
            out: Annotated[Path, typer.Option("--out", help="file to write: .csv (one row a tick) or .xdf (every stream)")],
            stream: Annotated[Optional[str], typer.Option(help="just this stream, at its own rate")] = None,
@@ -149,3 +142,11 @@ def export(session_id: SessionId,
         err.print(f"note: session {folder.name} did not close cleanly; exported up to its last flushed block",
                   markup=False, highlight=False, soft_wrap=True)
     typer.echo(f"{out}: {what}, {n} rows")
+
+
+def register(app: typer.Typer, user_errors) -> None:
+    """Add ``sessions list | show | rate | export`` to the main app (errors through ``user_errors``: exit 2)."""
+    sessions = typer.Typer(no_args_is_help=True, help="Recorded sessions: list, show, rate, export.")
+    for name, fn in (("list", list_sessions), ("show", show), ("rate", rate), ("export", export)):
+        sessions.command(name)(user_errors(fn))
+    app.add_typer(sessions, name="sessions")

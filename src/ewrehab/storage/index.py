@@ -89,7 +89,7 @@ class PatientRow:
     archived: bool
 
 
-def _json(obj: Any) -> str:
+def json_text(obj: Any) -> str:
     """Strict JSON; NaN and inf (e.g. λ where undefined) become null."""
     def clean(v):
         if hasattr(v, "tolist"):  # numpy scalars and arrays, without importing numpy here
@@ -204,7 +204,7 @@ class SessionIndex:
             stored = str(folder)
         try:
             self._write(f"INSERT INTO sessions ({_COLUMNS}) VALUES (?, ?, ?, ?, ?, ?, ?, NULL, ?, NULL, NULL, NULL, NULL, NULL)",
-                        (session_id, patient_id, joint, mode, _json(config), stored, float(started_at), RUNNING))
+                        (session_id, patient_id, joint, mode, json_text(config), stored, float(started_at), RUNNING))
         except sqlite3.IntegrityError:
             raise UserInputError(f"session {session_id} is already in the index") from None
 
@@ -213,7 +213,7 @@ class SessionIndex:
         if not isinstance(end_state, str) or not end_state or end_state == RUNNING:
             raise UserInputError(f"end state must be a non-empty string other than {RUNNING!r}, got {end_state!r}")
         n = self._write("UPDATE sessions SET state = ?, ended_at = ?, metrics = ? WHERE id = ? AND state = ?",
-                        (end_state, float(ended_at), _json(metrics), session_id, RUNNING))
+                        (end_state, float(ended_at), json_text(metrics), session_id, RUNNING))
         if n == 0:
             row = self.get(session_id)  # raises for an unknown id
             raise UserInputError(f"session {session_id} has already ended ({row.state})")

@@ -128,6 +128,29 @@ def test_overflow_is_recorded(tmp_path):
     assert any(e["kind"] == "storage_overflow" for e in s.events)
 
 
+def test_writer_failure_is_recorded(tmp_path):
+    """A disk that fails (here: every write raises) is recorded, never silent, and close returns."""
+    w = SessionWriter(tmp_path / "s", [TICK], {}, queue_blocks=64)
+    w.start()
+
+    def failing(*_):
+        raise OSError(28, "No space left on device")
+    w._write_block = failing
+    tb = w.stream("tick")
+    for k in range(4000):  # 80 blocks of 50 rows, a pool of 64
+        tb.next_row()[:] = (k * 1e-3, k, -k)
+        w.poll(k * 1e-3)
+        if k == 100:
+            time.sleep(0.05)  # let the writer meet the failure
+            assert w.error is not None and "No space left" in w.error
+            assert w.overflowed and tb.lost_rows == 0  # the fault shows at once, before rows are lost
+    assert tb.lost_rows > 0
+    w.close()
+    s = read_session(tmp_path / "s")
+    assert not s.complete and "No space left" in s.meta["storage"]["error"]
+    assert s.meta["storage"]["lost_rows"]["tick"] == tb.lost_rows
+
+
 def test_rows_are_preallocated_views(tmp_path):
     """In steady state next_row hands out the same few preallocated rows again and again."""
     w = SessionWriter(tmp_path / "s", [TICK], {}, queue_blocks=64)

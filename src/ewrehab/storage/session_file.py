@@ -201,8 +201,9 @@ class SessionWriter:
     ``queue_blocks`` is the pool size shared by the streams (each gets an equal part, at least
     4); ``fsync_s`` the interval between fsyncs (s). ``meta`` (JSON-ready) goes to
     ``meta.json`` at :meth:`start`; ``end_meta`` of :meth:`close` goes under its ``"end"`` key.
-    ``overflowed`` is True once a block could not be queued; ``error`` holds the writer
-    thread's failure, if any. Both are recorded in ``meta.json`` at close.
+    ``overflowed`` is True once data is or will be lost: a block could not be queued, or the
+    writer thread failed (then ``error`` says why and the rows that follow are counted as lost).
+    Both are recorded in ``meta.json`` at close.
     """
 
     def __init__(self, folder: Path, streams: Sequence[StreamSpec], meta: dict, *,
@@ -227,7 +228,6 @@ class SessionWriter:
         self._events: deque[tuple[float, str, str]] = deque()
         self._events_max = int(events_max)
         self._overflow_pending = False
-        self._error_reported = False
         self._last_poll = -math.inf
         per_stream = max(4, int(queue_blocks) // len(streams))
         self._buffers = {
@@ -263,7 +263,7 @@ class SessionWriter:
 
     def poll(self, now_s: float) -> None:
         """Call once a tick (``now_s`` on any monotonic clock, s): hands partial blocks over when
-        ``flush_s`` has passed, and records an overflow or writer failure as an event."""
+        ``flush_s`` has passed, and records an overflow as an event."""
         if now_s - self._last_poll < self.flush_s:
             return
         self._last_poll = now_s
@@ -275,9 +275,6 @@ class SessionWriter:
             lost = ", ".join(f"{b.name} {b.lost_rows}" for b in self._buffers.values() if b.lost_rows)
             self.event(now_s, "storage_overflow", f"writer queue full; rows lost so far: {lost or 'none'}; "
                                                   f"events lost: {self.lost_events}")
-        if self.error is not None and not self._error_reported:
-            self._error_reported = True
-            self.event(now_s, "storage_error", self.error)
 
     def _overflow(self) -> None:
         self.overflowed = True
@@ -322,6 +319,9 @@ class SessionWriter:
         self._stop.set()
         self._wake.set()
         self._thread.join()
+        if self.error is not None:  # the thread stopped early: release the files it left open
+            for f in self._files:
+                f.close()
         doc = self._meta_doc(complete=self.error is None)
         doc["end"] = dict(end_meta or {})
         write_json_atomic(self.folder / META, doc)
@@ -369,8 +369,9 @@ class SessionWriter:
             for f in self._files:
                 os.fsync(f.fileno())
                 f.close()
-        except Exception as e:  # disk full, I/O error: recorded, and the pool runs dry -> overflow
+        except Exception as e:  # disk full, I/O error: the recording is failing, a fault the tick sees at once
             self.error = f"{type(e).__name__}: {' '.join(str(e).split())}"
+            self.overflowed = True
 
     def _drain(self) -> None:
         ready = self._ready
@@ -444,8 +445,8 @@ def read_session(folder: Path) -> SessionData:
         raise UserInputError(f"not a session folder (no {META}): {folder}") from None
     except (OSError, ValueError) as e:
         raise UserInputError(f"cannot read {folder / META}: {' '.join(str(e).split())}") from None
-    if meta.get("format") != FORMAT:
-        raise UserInputError(f"{folder / META} is not an ewrehab session (format {meta.get('format')!r})")
+    if not isinstance(meta, dict) or meta.get("format") != FORMAT or not isinstance(meta.get("streams"), list):
+        raise UserInputError(f"{folder / META} is not an ewrehab session meta file ({FORMAT})")
     streams: dict[str, dict[str, np.ndarray]] = {}
     truncated = []
     closed_all = True

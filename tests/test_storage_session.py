@@ -96,12 +96,12 @@ def test_cut_file_reads_a_prefix(tmp_path):
     cut = tmp_path / "cut"
     shutil.copytree(tmp_path / "s", cut)
     last = 0
-    for size in range(0, len(data), 97):
+    for size in [*range(0, len(data) - 2000, 997), *range(len(data) - 2000, len(data), 41)]:  # finer near the end
         (cut / "tick.arrows").write_bytes(data[:size])
         s = read_session(cut)
         got = _cols(s.streams["tick"], TICK)
         assert not s.complete
-        assert last <= len(got) < len(full)
+        assert last <= len(got) <= len(full)  # a cut inside the end-of-stream marker loses no rows
         np.testing.assert_array_equal(got, full[:len(got)])
         last = len(got)
     assert last >= len(full) - 50  # only the last block is missing at the last cut

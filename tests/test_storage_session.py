@@ -148,7 +148,7 @@ def test_writer_failure_is_recorded(tmp_path):
     w.close()
     s = read_session(tmp_path / "s")
     assert not s.complete and "No space left" in s.meta["storage"]["error"]
-    assert s.meta["storage"]["lost_rows"]["tick"] == tb.lost_rows
+    assert s.meta["storage"]["lost_rows"]["tick"] == 4000 - len(s.streams["tick"]["t_s"]) == 4000
 
 
 def test_rows_are_preallocated_views(tmp_path):

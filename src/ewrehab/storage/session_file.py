@@ -343,7 +343,9 @@ class SessionWriter:
             "storage": {"flush_s": self.flush_s, "fsync_s": self.fsync_s, "overflowed": self.overflowed,
                         "error": self.error, "lost_events": self.lost_events,
                         "rows": {n: b.flushed_rows for n, b in self._buffers.items()},
-                        "lost_rows": {n: b.lost_rows for n, b in self._buffers.items()}},
+                        # rows that found no free block, and rows handed over that never reached the disk
+                        "lost_rows": {n: b.lost_rows + b.handed_rows - b.flushed_rows
+                                      for n, b in self._buffers.items()}},
         }
 
     # ------------------------------------------------------------ writer thread

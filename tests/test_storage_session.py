@@ -96,12 +96,12 @@ def test_cut_file_reads_a_prefix(tmp_path):
     cut = tmp_path / "cut"
     shutil.copytree(tmp_path / "s", cut)
     last = 0
-    for size in range(0, len(data), 97):
+    for size in [*range(0, len(data) - 2000, 997), *range(len(data) - 2000, len(data), 41)]:  # finer near the end
         (cut / "tick.arrows").write_bytes(data[:size])
         s = read_session(cut)
         got = _cols(s.streams["tick"], TICK)
         assert not s.complete
-        assert last <= len(got) < len(full)
+        assert last <= len(got) <= len(full)  # a cut inside the end-of-stream marker loses no rows
         np.testing.assert_array_equal(got, full[:len(got)])
         last = len(got)
     assert last >= len(full) - 50  # only the last block is missing at the last cut
@@ -126,6 +126,29 @@ def test_overflow_is_recorded(tmp_path):
     assert lost > 0 and len(got) + lost == 400 and s.meta["storage"]["overflowed"]
     assert np.all(np.isin(got, np.arange(400) * 1e-3)) and np.all(np.diff(got) > 0)
     assert any(e["kind"] == "storage_overflow" for e in s.events)
+
+
+def test_writer_failure_is_recorded(tmp_path):
+    """A disk that fails (here: every write raises) is recorded, never silent, and close returns."""
+    w = SessionWriter(tmp_path / "s", [TICK], {}, queue_blocks=64)
+    w.start()
+
+    def failing(*_):
+        raise OSError(28, "No space left on device")
+    w._write_block = failing
+    tb = w.stream("tick")
+    for k in range(4000):  # 80 blocks of 50 rows, a pool of 64
+        tb.next_row()[:] = (k * 1e-3, k, -k)
+        w.poll(k * 1e-3)
+        if k == 100:
+            time.sleep(0.05)  # let the writer meet the failure
+            assert w.error is not None and "No space left" in w.error
+            assert w.overflowed and tb.lost_rows == 0  # the fault shows at once, before rows are lost
+    assert tb.lost_rows > 0
+    w.close()
+    s = read_session(tmp_path / "s")
+    assert not s.complete and "No space left" in s.meta["storage"]["error"]
+    assert s.meta["storage"]["lost_rows"]["tick"] == 4000 - len(s.streams["tick"]["t_s"]) == 4000
 
 
 def test_rows_are_preallocated_views(tmp_path):

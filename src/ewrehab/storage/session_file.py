@@ -3,7 +3,8 @@
 A session is a folder: ``meta.json`` (written atomically at start and at close), one Arrow IPC
 *stream* file per signal (``<name>.arrows``, float64 columns, the first ``t_s``) and
 ``events.arrows`` (``t_s``, ``kind``, ``detail``). The producer (the tick) fills rows of
-preallocated blocks in place and hands whole blocks to a bounded queue; a background thread
+preallocated blocks in place and hands whole blocks to a bounded queue; a background thread,
+woken by each hand-over (so it runs while the tick sleeps) and at least every ``flush_s / 4``,
 writes each block as one record batch straight to the OS (unbuffered files), so a block is on
 disk once written and survives ``kill -9``; ``fsync`` every ``fsync_s`` guards against power
 loss. A stream file cut inside its last batch still reads up to that batch.
@@ -31,11 +32,10 @@ import numpy as np
 import pyarrow as pa
 
 from ..errors import UserInputError
+from .paths import META, SUFFIX
 
 FORMAT = "ewrehab-session/1"
-META = "meta.json"
 EVENTS = "events"
-SUFFIX = ".arrows"
 _EOS = b"\xff\xff\xff\xff\x00\x00\x00\x00"  # Arrow IPC end-of-stream marker, written by a clean close
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_-]*$")
 _RESERVED = ("format", "streams", "complete", "end", "storage")
@@ -157,6 +157,7 @@ class StreamBuffer:
             else:
                 cur.n = n
                 self._writer._ready.append(cur)
+                self._writer._wake.set()  # the writer runs now, while the tick sleeps
                 self.handed_rows += n
         try:
             self._cur = self._free.pop()
@@ -200,8 +201,9 @@ class SessionWriter:
     ``queue_blocks`` is the pool size shared by the streams (each gets an equal part, at least
     4); ``fsync_s`` the interval between fsyncs (s). ``meta`` (JSON-ready) goes to
     ``meta.json`` at :meth:`start`; ``end_meta`` of :meth:`close` goes under its ``"end"`` key.
-    ``overflowed`` is True once a block could not be queued; ``error`` holds the writer
-    thread's failure, if any. Both are recorded in ``meta.json`` at close.
+    ``overflowed`` is True once data is or will be lost: a block could not be queued, or the
+    writer thread failed (then ``error`` says why and the rows that follow are counted as lost).
+    Both are recorded in ``meta.json`` at close.
     """
 
     def __init__(self, folder: Path, streams: Sequence[StreamSpec], meta: dict, *,
@@ -226,7 +228,6 @@ class SessionWriter:
         self._events: deque[tuple[float, str, str]] = deque()
         self._events_max = int(events_max)
         self._overflow_pending = False
-        self._error_reported = False
         self._last_poll = -math.inf
         per_stream = max(4, int(queue_blocks) // len(streams))
         self._buffers = {
@@ -235,6 +236,7 @@ class SessionWriter:
             for s in streams
         }
         self._stop = threading.Event()
+        self._wake = threading.Event()
         self._thread: threading.Thread | None = None
         self._files: list[pa.NativeFile] = []
         self._ipc: dict[str, pa.ipc.RecordBatchStreamWriter] = {}
@@ -261,7 +263,7 @@ class SessionWriter:
 
     def poll(self, now_s: float) -> None:
         """Call once a tick (``now_s`` on any monotonic clock, s): hands partial blocks over when
-        ``flush_s`` has passed, and records an overflow or writer failure as an event."""
+        ``flush_s`` has passed, and records an overflow as an event."""
         if now_s - self._last_poll < self.flush_s:
             return
         self._last_poll = now_s
@@ -273,9 +275,6 @@ class SessionWriter:
             lost = ", ".join(f"{b.name} {b.lost_rows}" for b in self._buffers.values() if b.lost_rows)
             self.event(now_s, "storage_overflow", f"writer queue full; rows lost so far: {lost or 'none'}; "
                                                   f"events lost: {self.lost_events}")
-        if self.error is not None and not self._error_reported:
-            self._error_reported = True
-            self.event(now_s, "storage_error", self.error)
 
     def _overflow(self) -> None:
         self.overflowed = True
@@ -318,7 +317,11 @@ class SessionWriter:
             if b._i:
                 b._handover()
         self._stop.set()
+        self._wake.set()
         self._thread.join()
+        if self.error is not None:  # the thread stopped early: release the files it left open
+            for f in self._files:
+                f.close()
         doc = self._meta_doc(complete=self.error is None)
         doc["end"] = dict(end_meta or {})
         write_json_atomic(self.folder / META, doc)
@@ -340,13 +343,15 @@ class SessionWriter:
             "storage": {"flush_s": self.flush_s, "fsync_s": self.fsync_s, "overflowed": self.overflowed,
                         "error": self.error, "lost_events": self.lost_events,
                         "rows": {n: b.flushed_rows for n, b in self._buffers.items()},
-                        "lost_rows": {n: b.lost_rows for n, b in self._buffers.items()}},
+                        # rows that found no free block, and rows handed over that never reached the disk
+                        "lost_rows": {n: b.lost_rows + b.handed_rows - b.flushed_rows
+                                      for n, b in self._buffers.items()}},
         }
 
     # ------------------------------------------------------------ writer thread
 
     def _run(self) -> None:
-        cycle = self.flush_s / 4
+        cycle = self.flush_s / 4  # a wake-up at the latest; a handed-over block wakes it at once
         last_sync = time.monotonic()
         try:
             while True:
@@ -359,14 +364,16 @@ class SessionWriter:
                     last_sync = now
                 if stopping:
                     break
-                self._stop.wait(cycle)
+                self._wake.wait(cycle)
+                self._wake.clear()
             for w in self._ipc.values():
                 w.close()  # writes the end-of-stream marker
             for f in self._files:
                 os.fsync(f.fileno())
                 f.close()
-        except Exception as e:  # disk full, I/O error: recorded, and the pool runs dry -> overflow
+        except Exception as e:  # disk full, I/O error: the recording is failing, a fault the tick sees at once
             self.error = f"{type(e).__name__}: {' '.join(str(e).split())}"
+            self.overflowed = True
 
     def _drain(self) -> None:
         ready = self._ready
@@ -440,8 +447,8 @@ def read_session(folder: Path) -> SessionData:
         raise UserInputError(f"not a session folder (no {META}): {folder}") from None
     except (OSError, ValueError) as e:
         raise UserInputError(f"cannot read {folder / META}: {' '.join(str(e).split())}") from None
-    if meta.get("format") != FORMAT:
-        raise UserInputError(f"{folder / META} is not an ewrehab session (format {meta.get('format')!r})")
+    if not isinstance(meta, dict) or meta.get("format") != FORMAT or not isinstance(meta.get("streams"), list):
+        raise UserInputError(f"{folder / META} is not an ewrehab session meta file ({FORMAT})")
     streams: dict[str, dict[str, np.ndarray]] = {}
     truncated = []
     closed_all = True

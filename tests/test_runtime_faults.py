@@ -162,8 +162,8 @@ def test_estop_from_the_terminal_view(tmp_path):
 
 
 def test_loop_overrun_is_a_fault_in_real_time(tmp_path):
-    """The one real-time test: a 50 ms stall of the drive write makes the next tick late."""
-    r, data, _ = run_short(tmp_path, [SimFault("stall", 0.7, 0.0, value=0.05)], **{
+    """The one real-time test: a 100 ms stall of the drive write (beyond the 50 ms overrun limit) makes the next tick late."""
+    r, data, _ = run_short(tmp_path, [SimFault("stall", 0.7, 0.0, value=0.1)], **{
         "session.realtime": True, "session.duration_s": 0.5, "session.sched_fifo": False})
     assert r.state is State.FAULT and r.exit_code == 3
     assert "loop overrun" in r.faults[0]["reason"]

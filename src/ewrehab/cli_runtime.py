@@ -4,8 +4,8 @@
 session, and shows a live view (rich, ~10 Hz) in a separate process that reads the tick's
 lock-free snapshot over shared memory, so rendering never holds the loop's interpreter lock.
 Keys in the view: ``e`` or space = e-stop, ``p`` = pause / resume. Ctrl-C and SIGTERM end the
-session through a safe stop. Exit codes: 0 ended normally, 2 bad input or configuration,
-3 ended in a safety fault.
+session through a safe stop; SIGUSR1 is an e-stop (a fault). Exit codes: 0 ended normally,
+2 bad input or configuration, 3 ended in a safety fault.
 """
 
 from __future__ import annotations
@@ -89,6 +89,7 @@ def run(
                 config=cfg.model_dump(mode="json"), folder=folder, started_at=now.timestamp())
     handlers = {s: signal.signal(s, lambda n, _f: session.request_stop(signal.Signals(n).name))
                 for s in (signal.SIGINT, signal.SIGTERM)}
+    handlers[signal.SIGUSR1] = signal.signal(signal.SIGUSR1, lambda n, _f: session.request_estop("SIGUSR1"))
     result = None
     try:
         if live:

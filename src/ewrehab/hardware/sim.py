@@ -128,59 +128,75 @@ class SimRobot:
             self._brake_t = math.inf
 
 
-class SimEMG(EMGSource):
+class _SimStream:
+    """A sampled stream of the sim: a new sample each tick unless ``_hold`` (no delivery) is
+    injected; the source values, then the injected corruptions (NaN, offsets)."""
+
+    _hold = ""
+    _nan = ""
+
+    def __init__(self, robot: SimRobot, n: int) -> None:
+        self.r = robot
+        self.rate_hz = 1.0 / robot.dt
+        self.sample = Sample(np.zeros(n))
+
+    def start(self) -> None:
+        self.r.start()
+
+    def _source(self) -> np.ndarray:
+        raise NotImplementedError
+
+    def _corrupt(self, x: np.ndarray) -> None:
+        """Apply the injected value faults other than NaN (default none)."""
+
+    def read(self) -> Sample:
+        r, s = self.r, self.sample
+        if r.active(self._hold) is None:
+            s.x[:] = self._source()
+            s.t_s = r.now()
+            s.seq += 1
+            if r.active(self._nan) is not None:
+                s.x[:] = math.nan
+            self._corrupt(s.x)
+        return s
+
+
+class SimEMG(_SimStream, EMGSource):
     """The subject's sEMG (biceps, pronator teres, supinator), V, one sample per tick."""
 
     n_channels = 3
+    _hold, _nan = "emg_drop", "emg_nan"
 
     def __init__(self, robot: SimRobot) -> None:
-        self.r = robot
-        self.rate_hz = 1.0 / robot.dt
-        self.sample = Sample(np.zeros(3))
+        super().__init__(robot, self.n_channels)
 
-    def start(self) -> None:
-        self.r.start()
+    def _source(self) -> np.ndarray:
+        return self.r._emg
 
-    def read(self) -> Sample:
-        r, s = self.r, self.sample
-        if r.active("emg_drop") is None:
-            s.x[:] = r._emg
-            s.t_s = r.now()
-            s.seq += 1
-            if r.active("emg_nan") is not None:
-                s.x[:] = math.nan
-            f = r.active("electrode_off")
-            if f is not None:
-                s.x[f.channel] = 0.0
-            f = r.active("emg_spike")
-            if f is not None:
-                s.x[f.channel] = f.value
-        return s
+    def _corrupt(self, x: np.ndarray) -> None:
+        f = self.r.active("electrode_off")
+        if f is not None:
+            x[f.channel] = 0.0
+        f = self.r.active("emg_spike")
+        if f is not None:
+            x[f.channel] = f.value
 
 
-class SimForce(ForceSensor):
+class SimForce(_SimStream, ForceSensor):
     """The plant's handle force sensor (noise, resolution, bias as configured in the plant), N."""
 
+    _hold, _nan = "force_stale", "force_nan"
+
     def __init__(self, robot: SimRobot) -> None:
-        self.r = robot
-        self.rate_hz = 1.0 / robot.dt
-        self.sample = Sample(np.zeros(3))
+        super().__init__(robot, 3)
 
-    def start(self) -> None:
-        self.r.start()
+    def _source(self) -> np.ndarray:
+        return self.r._out[O_F]
 
-    def read(self) -> Sample:
-        r, s = self.r, self.sample
-        if r.active("force_stale") is None:
-            s.x[:] = r._out[O_F]
-            s.t_s = r.now()
-            s.seq += 1
-            if r.active("force_nan") is not None:
-                s.x[:] = math.nan
-            f = r.active("force_spike")
-            if f is not None:
-                s.x[f.channel] += f.value
-        return s
+    def _corrupt(self, x: np.ndarray) -> None:
+        f = self.r.active("force_spike")
+        if f is not None:
+            x[f.channel] += f.value
 
 
 class SimDrives(Drives):

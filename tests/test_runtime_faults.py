@@ -141,22 +141,30 @@ def test_estop_from_the_backend(tmp_path):
     assert_safe_stop(r, data, "e-stop")
 
 
-def test_estop_from_the_terminal_view(tmp_path):
+def _with_hook(tmp_path, name, hook, snapshot=None, **over):
+    """A short session whose tick calls ``hook(session, t)`` first."""
     from ewrehab.runtime.session import Session
-    from ewrehab.runtime.snapshot import Snapshot
     from runtime_helpers import short_config
 
-    snap = Snapshot()
-    s = Session(short_config(), tmp_path / "k", snapshot=snap)
+    s = Session(short_config(**over), tmp_path / name, snapshot=snapshot)
     orig = s.tick
 
     def tick(t):
-        if abs(t - T_FAULT) < 1e-9:
-            snap.request_estop()  # what the view process does on the key
+        hook(s, t)
         orig(t)
     s.tick = tick
-    r = s.run()
-    data = read_session(tmp_path / "k")
+    return s.run(), read_session(tmp_path / name), s
+
+
+def test_estop_from_the_terminal_view(tmp_path):
+    from ewrehab.runtime.snapshot import Snapshot
+
+    snap = Snapshot()
+
+    def key(s, t):
+        if abs(t - T_FAULT) < 1e-9:
+            snap.request_estop()  # what the view process does on the key
+    r, data, _ = _with_hook(tmp_path, "k", key, snapshot=snap)
     f = assert_safe_stop(r, data, "external e-stop")
     assert "e-stop key" in f["reason"]
 
@@ -219,3 +227,31 @@ def test_kill_9_keeps_every_flushed_block(tmp_path):
     n_emg = len(data.streams["emg"]["t_s"])
     assert abs(n_emg - len(t)) <= 200  # the streams' last flushed blocks end within a block of each other
     assert any(e["kind"] == "state" and "calibrating" in e["detail"] for e in data.events)
+
+
+def test_a_full_recording_queue_is_a_fault(tmp_path):
+    def overflow(s, t):
+        if abs(t - T_FAULT) < 1e-9:
+            s.writer.overflowed = True  # what the writer sets when a block cannot be queued
+    r, data, _ = _with_hook(tmp_path, "o", overflow)
+    assert_safe_stop(r, data, "recording overflow")
+
+
+def test_pause_holds_the_pose_and_resume_continues(tmp_path):
+    from ewrehab.runtime.snapshot import IDX, Snapshot
+
+    snap = Snapshot()
+
+    def keys(s, t):
+        if abs(t - 1.5) < 1e-9 or abs(t - 2.0) < 1e-9:
+            snap.a[IDX["pause_request"]] = 1.0 - snap.a[IDX["pause_request"]]  # the view's p key
+    r, data, _ = _with_hook(tmp_path, "p", keys, snapshot=snap, **{"session.mode": "passive"})
+    assert r.state is State.STOPPED and r.exit_code == 0
+    assert [tr.dst for tr in r.transitions][2:5] == [State.TRAINING, State.PAUSED, State.TRAINING]
+    tk = data.streams["tick"]
+    paused = tk["state"] == State.PAUSED
+    assert 495 <= paused.sum() <= 505
+    q = tk["q_elbow_rad"][paused]
+    assert np.ptp(q[100:]) < np.radians(0.5)  # held still (after the stop from the move settles)
+    q_ref = tk["q_ref_elbow_rad"][paused]
+    assert np.ptp(q_ref) == 0.0

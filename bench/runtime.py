@@ -2,7 +2,7 @@
 beside four empty loops measured in the same run.
 
 1. ``ewrehab run --mode active --joint elbow --duration D`` in a pseudo-terminal (so the live view
-   renders, at ~10 Hz, as for a user), SCHED_FIFO when permitted; from its recording: period
+   renders, at ~10 Hz, as for a user), SCHED_FIFO when permitted, pinned to the empty loops' CPU; from its recording: period
    error median / p99 / p99.9 / max (µs), overruns, the per-tick compute of the pipeline (read
    -> supervisor -> loop -> command, without the sim's physics step) and the whole tick with it,
    and the session process's CPU use.
@@ -33,6 +33,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import cpu_name, load_note  # noqa: E402
 
+LOOP_CPU = (os.cpu_count() or 1) - 1  # the CPU of the loops with affinity (the session too)
+
 
 def empty_loop(kind: str, fifo: bool, seconds: float, rate_hz: float) -> dict:
     """One empty loop (run in a child process); returns its period statistics and scheduling."""
@@ -40,8 +42,7 @@ def empty_loop(kind: str, fifo: bool, seconds: float, rate_hz: float) -> dict:
 
     period = 1.0 / rate_hz
     n = int(seconds * rate_hz)
-    rt = realtime_setup(fifo, (os.cpu_count() or 1) - 1 if fifo else -1) if fifo else {"sched": "SCHED_OTHER",
-                                                                                       "affinity": "none"}
+    rt = realtime_setup(True, LOOP_CPU) if fifo else {"sched": "SCHED_OTHER", "affinity": "none"}
     clock = TickClock(period, True, n, spin_s=200e-6 if kind == "spin" else 0.0)
     with frozen_gc():
         clock.start()
@@ -54,13 +55,17 @@ def run_session(duration: float, rate_hz: float) -> dict:
     """``ewrehab run`` in a pseudo-terminal; the figures from its recording and rusage."""
     from ewrehab.storage.session_file import read_session
 
+    from ewrehab.runtime.config import default_toml
+
     exe = str(Path(sys.executable).with_name("ewrehab"))
     with tempfile.TemporaryDirectory() as data:
+        cfg = Path(data) / "bench.toml"  # the same CPU as the empty loops with affinity
+        cfg.write_text(default_toml().replace("cpu = -1", f"cpu = {LOOP_CPU}", 1))
         master, slave = pty.openpty()
         t0 = time.perf_counter()
-        p = subprocess.Popen([exe, "run", "--mode", "active", "--joint", "elbow", "--duration", str(duration),
-                              "--rate", str(rate_hz), "--data-dir", data], stdin=slave, stdout=slave, stderr=slave,
-                             close_fds=True)
+        p = subprocess.Popen([exe, "run", "--config", str(cfg), "--mode", "active", "--joint", "elbow",
+                              "--duration", str(duration), "--rate", str(rate_hz), "--data-dir", data],
+                             stdin=slave, stdout=slave, stderr=slave, close_fds=True)
         os.close(slave)
         screen = bytearray()
 

@@ -17,14 +17,15 @@ TICK = StreamSpec("tick", ("t_s", "q_elbow_rad", "tau_elbow_nm", "k"), 1000.0)
 EMG = StreamSpec("emg", ("t_s", "emg_biceps_v", "emg_triceps_v"), 2000.0)
 
 
-def tick_values(k: np.ndarray) -> list[np.ndarray]:
-    """Tick columns for sample indices ``k``."""
-    return [k * 1e-3, np.sin(k * 1e-2), -0.25 * k, k.astype(np.float64)]
+def tick_values(k):
+    """Tick columns for sample indices ``k`` (float64 scalar or array). Only correctly rounded
+    arithmetic, so scalar and vector code give the same bits."""
+    return [k * 1e-3, (k % 1000) * 1e-3 - 0.5, -0.25 * k, k * 1.0]
 
 
-def emg_values(j: np.ndarray) -> list[np.ndarray]:
-    """sEMG columns for sample indices ``j``."""
-    return [j * 5e-4, 1e-4 * np.cos(j * 0.3), 1e-6 * j]
+def emg_values(j):
+    """sEMG columns for sample indices ``j`` (float64 scalar or array), in V."""
+    return [j * 5e-4, 1e-4 * ((j * 7) % 13 - 6), 1e-6 * j]
 
 
 def main(folder: Path) -> None:
@@ -40,10 +41,10 @@ def main(folder: Path) -> None:
         while (now := time.monotonic()) < t0 + k * 1e-3:
             time.sleep(max(0.0, t0 + k * 1e-3 - now - 2e-4))
         row = tick.next_row()
-        kk = np.float64(k)
-        row[0], row[1], row[2], row[3] = kk * 1e-3, np.sin(kk * 1e-2), -0.25 * kk, kk
+        for c, v in enumerate(tick_values(np.float64(k))):
+            row[c] = v
         if k % 10 == 9:
-            j = np.arange(2 * (k - 9), 2 * (k + 1))
+            j = np.arange(2 * (k - 9), 2 * (k + 1), dtype=np.float64)
             for c, v in enumerate(emg_values(j)):
                 block[:, c] = v
             emg.push(block)

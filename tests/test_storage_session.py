@@ -216,7 +216,7 @@ def test_kill_9_keeps_every_flushed_block(tmp_path):
     s = read_session(folder)
     assert not s.complete and s.meta["end"] is None
     n_tick, n_emg = len(s.streams["tick"]["t_s"]), len(s.streams["emg"]["t_s"])
-    k, j = np.arange(n_tick), np.arange(n_emg)
+    k, j = np.arange(n_tick, dtype=np.float64), np.arange(n_emg, dtype=np.float64)
     for c, v in zip(("t_s", "q_elbow_rad", "tau_elbow_nm", "k"), tick_values(k)):
         np.testing.assert_array_equal(s.streams["tick"][c], v)
     for c, v in zip(("t_s", "emg_biceps_v", "emg_triceps_v"), emg_values(j)):

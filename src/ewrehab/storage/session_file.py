@@ -40,6 +40,7 @@ _EOS = b"\xff\xff\xff\xff\x00\x00\x00\x00"  # Arrow IPC end-of-stream marker, wr
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_-]*$")
 _RESERVED = ("format", "streams", "complete", "end", "storage")
 _EVENT_SCHEMA = pa.schema([("t_s", pa.float64()), ("kind", pa.string()), ("detail", pa.string())])
+_F64 = pa.float64()
 _IRREGULAR_ROWS = 64  # rows per block of a stream without a nominal rate (poll still bounds its span)
 
 
@@ -387,9 +388,11 @@ class SessionWriter:
             self._write_events([self._events.popleft() for _ in range(n)])
 
     def _write_block(self, b: StreamBuffer, rows: np.ndarray) -> None:
-        cols = np.ascontiguousarray(rows.T)
-        self._ipc[b.spec.name].write_batch(pa.RecordBatch.from_arrays([pa.array(c) for c in cols], schema=b.schema))
-        b.flushed_rows += len(rows)
+        n = len(rows)
+        buf = pa.py_buffer(np.ascontiguousarray(rows.T))  # one copy, column after column
+        cols = [pa.Array.from_buffers(_F64, n, [None, buf.slice(8 * n * j, 8 * n)]) for j in range(b.ncols)]
+        self._ipc[b.spec.name].write_batch(pa.RecordBatch.from_arrays(cols, schema=b.schema))
+        b.flushed_rows += n
 
     def _write_events(self, ev: list[tuple[float, str, str]]) -> None:
         t, kind, detail = zip(*ev) if ev else ((), (), ())

@@ -128,6 +128,12 @@ def test_export_csv_and_xdf(data, tmp_path):
     units = [(c["unit"] or [""])[0] for c in by["tick"]["info"]["desc"][0]["channels"][0]["channel"]]
     assert units == ["rad", "N", ""]
     assert by["events"]["time_series"] == [["state", "training"]]
+    out = tmp_path / "events.csv"
+    _ok(["sessions", "export", sid, "--out", str(out), "--stream", "events", "--data-dir", str(root)])
+    assert pd.read_csv(out).to_dict("records") == [{"t_s": 0.0, "kind": "state", "detail": "training"}]
+    out = tmp_path / "emg.xdf"
+    _ok(["sessions", "export", sid, "--out", str(out), "--stream", "emg", "--data-dir", str(root)])
+    assert [s["info"]["name"][0] for s in pyxdf.load_xdf(str(out))[0]] == ["emg"]
     assert not list(tmp_path.glob(".*.tmp"))  # temporary files renamed away
 
 
@@ -164,6 +170,7 @@ def test_bad_input(data, tmp_path):
     _fails(["sessions", "export", sid, "--out", str(index_path(root)), *d], "overwrite an input")
     assert (folder / "tick.arrows").read_bytes() == before
     _fails(["sessions", "export", sid, "--out", str(tmp_path / "x.parquet"), *d], "unknown export format")
+    _fails(["sessions", "export", sid, "--out", str(tmp_path / "x.xdfz"), *d], "unknown export format")
     _fails(["sessions", "export", sid, "--out", str(tmp_path / "x.csv"), "--stream", "imu", *d], "no stream 'imu'")
     _fails(["sessions", "export", sid, "--out", str(tmp_path / "no" / "x.csv"), *d], "does not exist")
     model = tmp_path / "m.json"

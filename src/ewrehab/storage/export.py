@@ -19,14 +19,14 @@ import numpy as np
 import pandas as pd
 
 from ..errors import UserInputError
-from ..io.recordings import XDF_EXT, Recording, load_recording
+from ..io.recordings import Recording, load_recording
 from ..io.xdf_write import XdfStream, write_xdf
 from .index import SessionIndex, locate_session
 from .paths import data_dir, index_path
 from .session_file import EVENTS, SessionData, StreamSpec, read_session
 
 TICK = "tick"
-CSV_EXT = (".csv",)
+CSV, XDF = ".csv", ".xdf"  # exported XDF is not compressed, so not .xdfz
 _XDF_TYPES = {"emg": "EMG", "force": "Force"}
 # Unit-suffix of a column name -> unit, longest first ("qd_elbow_rad_s" is rad/s, not s).
 _SUFFIX_UNITS = (("_rad_s2", "rad/s^2"), ("_rad_s", "rad/s"), ("_nm", "N*m"), ("_mv", "mV"), ("_uv", "uV"),
@@ -80,7 +80,7 @@ def xdf_streams(data: SessionData, names: list[str] | None = None, events: bool 
     the other columns the channels (labels as the column names, units from :func:`column_unit`)."""
     specs = _specs(data)
     out = []
-    for name in names or list(specs):
+    for name in list(specs) if names is None else names:
         spec, cols = specs[name], data.streams[name]
         out.append(XdfStream(
             name=name, type=_XDF_TYPES.get(name, name), channel_labels=list(spec.columns[1:]),
@@ -100,28 +100,30 @@ def xdf_streams(data: SessionData, names: list[str] | None = None, events: bool 
 
 def export_session(folder: Path, out: Path, stream: str | None = None,
                    inputs: list[Path] = ()) -> tuple[str, int, bool]:
-    """Write session ``folder`` to ``out``: CSV of ``stream`` (default "tick", one row a tick),
-    or XDF of every stream (or just ``stream``). Returns what was written, the number of rows,
-    and whether the session closed cleanly."""
+    """Write session ``folder`` to ``out``: CSV of ``stream`` (default "tick", one row a tick;
+    "events" for the events), or XDF of every stream and the events (or just ``stream``).
+    Returns what was written, the number of rows, and whether the session closed cleanly."""
     out = Path(out)
     check_output(out, [folder, *inputs])
     ext = out.suffix.lower()
-    if ext not in CSV_EXT + XDF_EXT:
-        raise UserInputError(f"unknown export format {ext or out.name!r} (use .csv or .xdf)")
+    if ext not in (CSV, XDF):
+        raise UserInputError(f"unknown export format {ext or out.name!r} (use {CSV} or {XDF})")
     data = read_session(folder)
     specs = _specs(data)
-    if stream is not None and stream not in specs:
-        raise UserInputError(f"no stream {stream!r} in session {folder.name} (have {', '.join(specs)})")
+    if stream is not None and stream not in (*specs, EVENTS):
+        raise UserInputError(f"no stream {stream!r} in session {folder.name} (have {', '.join((*specs, EVENTS))})")
+    name = stream or TICK
+    if ext == CSV and name not in (*specs, EVENTS):
+        raise UserInputError(f"session {folder.name} has no {TICK!r} stream; choose one with --stream "
+                             f"({', '.join(specs)})")
     with atomic_output(out, [folder, *inputs]) as tmp:
-        if ext in CSV_EXT:
-            name = stream or TICK
-            if name not in specs:
-                raise UserInputError(f"session {folder.name} has no {TICK!r} stream; choose one with --stream "
-                                     f"({', '.join(specs)})")
-            frame = pd.DataFrame({c: data.streams[name][c] for c in specs[name].columns})
+        if ext == CSV:
+            frame = (pd.DataFrame(data.events, columns=["t_s", "kind", "detail"]) if name == EVENTS
+                     else pd.DataFrame({c: data.streams[name][c] for c in specs[name].columns}))
             frame.to_csv(tmp, index=False)
             return f"stream {name}", len(frame), data.complete
-        streams = xdf_streams(data, [stream] if stream else None, events=stream is None)
+        names = None if stream is None else [s for s in specs if s == stream]
+        streams = xdf_streams(data, names, events=stream in (None, EVENTS))
         write_xdf(tmp, streams)
         return f"{len(streams)} streams", sum(len(s.time_stamps) for s in streams), data.complete
 

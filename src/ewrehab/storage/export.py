@@ -9,7 +9,6 @@ that would replace an input (a file of the session, the index) is refused.
 from __future__ import annotations
 
 import os
-import re
 import tempfile
 from contextlib import contextmanager
 from pathlib import Path
@@ -22,7 +21,7 @@ from ..errors import UserInputError
 from ..io.recordings import Recording, load_recording
 from ..io.xdf_write import XdfStream, write_xdf
 from .index import SessionIndex, locate_session
-from .paths import data_dir, index_path
+from .paths import data_dir, index_path, is_session_id
 from .session_file import EVENTS, SessionData, StreamSpec, read_session
 
 TICK = "tick"
@@ -158,7 +157,7 @@ def _find_column(specs: dict[str, StreamSpec], name: str, role: str) -> str:
 def is_session_ref(path: Path) -> bool:
     """True for a session folder or a session id (rather than a recording file)."""
     path = Path(path)
-    return path.is_dir() or (not path.exists() and re.fullmatch(r"\d{8}T\d{6}Z-[0-9a-f]{4}", path.name) is not None)
+    return path.is_dir() or (not path.exists() and is_session_id(str(path)))
 
 
 def load_recording_or_session(path: Path, emg: list[str], force: str | None = None, **kw) -> Recording:

@@ -52,8 +52,13 @@ def new_session_id(now: datetime) -> str:
     return f"{now.astimezone(timezone.utc):%Y%m%dT%H%M%S}Z-{secrets.token_hex(2)}"
 
 
+def is_session_id(text: str) -> bool:
+    """True if ``text`` has the form of :func:`new_session_id`."""
+    return isinstance(text, str) and _SESSION_ID.match(text) is not None
+
+
 def check_session_id(session_id: str) -> str:
     """``session_id`` if it has the form of :func:`new_session_id`, else a UserInputError."""
-    if not isinstance(session_id, str) or not _SESSION_ID.match(session_id):
+    if not is_session_id(session_id):
         raise UserInputError(f"not a session id: {session_id!r} (expected like 20261215T030012Z-3fa2)")
     return session_id

@@ -10,7 +10,6 @@ from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
-
 from rich.console import Console
 
 from .errors import UserInputError
@@ -40,10 +39,11 @@ def _when(t: float | None) -> str:
 
 
 def _state(row: SessionRow, now: float) -> str:
-    """The index state; a "running" session whose files stopped growing is "interrupted"."""
+    """The index state; a "running" session whose files stopped growing is "interrupted" (one
+    whose files do not exist yet is still starting: "running")."""
     if row.state != RUNNING:
         return row.state
-    newest = max((p.stat().st_mtime for p in row.folder.glob("*" + SUFFIX)), default=row.started_at)
+    newest = max((p.stat().st_mtime for p in row.folder.glob("*" + SUFFIX)), default=now)
     return RUNNING if now - newest <= STALE_S else "interrupted"
 
 
@@ -55,7 +55,7 @@ def list_sessions(data: DataDir = None,
     now = time.time()
     if as_json:
         typer.echo(json_text([{"id": r.session_id, "patient": r.patient_id, "joint": r.joint, "mode": r.mode,
-                      "start": _when(r.started_at), "state": _state(r, now)} for r in rows]))
+                               "start": _when(r.started_at), "state": _state(r, now)} for r in rows]))
         return
     for r in rows:
         typer.echo(f"{r.session_id}  {r.patient_id}  {r.joint}  {r.mode}  {_when(r.started_at)}  {_state(r, now)}")

@@ -107,6 +107,27 @@ def test_cut_file_reads_a_prefix(tmp_path):
     assert last >= len(full) - 50  # only the last block is missing at the last cut
 
 
+def test_no_row_waits_longer_than_flush_s(tmp_path):
+    """Driven in simulated time, every row older than flush_s is handed to the writer by poll."""
+    w = SessionWriter(tmp_path / "s", [TICK, EMG, FORCE], {}, flush_s=0.05)
+    w.start()
+    tb, eb, fb = w.stream("tick"), w.stream("emg"), w.stream("force")
+    block = np.zeros((20, 4))
+    for k in range(3000):
+        t = k * 1e-3
+        tb.next_row()[0] = t
+        if k % 10 == 9:
+            eb.push(block)
+        if k % 7 == 0:
+            fb.next_row()[0] = t
+        w.poll(t)
+        older = int(np.floor((t - 0.05) * 1e3)) + 1  # ticks 0 .. t - flush_s
+        assert tb.handed_rows >= older
+        assert eb.handed_rows >= 2 * older - 20  # sEMG arrives in 10 ms blocks
+        assert fb.handed_rows >= (older + 6) // 7
+    w.close()
+
+
 def test_overflow_is_recorded(tmp_path):
     w = SessionWriter(tmp_path / "s", [TICK], {}, queue_blocks=4)
     gate = threading.Event()

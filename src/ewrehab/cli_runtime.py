@@ -10,6 +10,7 @@ session through a safe stop; SIGUSR1 is an e-stop (a fault). Exit codes: 0 ended
 
 from __future__ import annotations
 
+import contextlib
 import multiprocessing as mp
 import os
 import signal
@@ -48,6 +49,45 @@ def _summary(console: Console, result, folder: Path, session_id: str) -> None:
                       highlight=False)
 
 
+def _run_session(cfg: RunConfig, root: Path, sid: str, folder: Path, now: datetime, shm):
+    """Index, run and close one session (with the live view when ``shm`` is given); its result."""
+    from .runtime.session import Session
+    from .storage.index import SessionIndex
+    from .storage.paths import index_path
+
+    snapshot = Snapshot(shm.buf) if shm is not None else None
+    session = Session(cfg, folder, snapshot=snapshot, meta={"session_id": sid, "patient_id": cfg.session.patient_id})
+    index = SessionIndex(index_path(root))
+    index.begin(session_id=sid, patient_id=cfg.session.patient_id, joint=cfg.session.joint, mode=cfg.session.mode,
+                config=cfg.model_dump(mode="json"), folder=folder, started_at=now.timestamp())
+    handlers = {s: signal.signal(s, lambda n, _f: session.request_stop(signal.Signals(n).name))
+                for s in (signal.SIGINT, signal.SIGTERM)}
+    handlers[signal.SIGUSR1] = signal.signal(signal.SIGUSR1, lambda n, _f: session.request_estop("SIGUSR1"))
+    result = view = None
+    try:
+        if snapshot is not None:
+            view = mp.get_context("spawn").Process(target=view_main, args=(shm.name,), daemon=True)
+            view.start()
+            t_wait = time.monotonic() + VIEW_START_S  # let it finish starting before the clock does
+            while snapshot.a[IDX["view_ready"]] == 0.0 and view.is_alive() and time.monotonic() < t_wait:
+                time.sleep(0.02)
+        result = session.run()
+    finally:
+        for s, h in handlers.items():
+            signal.signal(s, h)
+        index.end(sid, end_state=result.state.name.lower() if result is not None else "error", ended_at=time.time(),
+                  metrics={} if result is None else {**result.metrics, "timing": result.timing})
+        index.close()
+        if view is not None:
+            a = snapshot.begin()
+            a[IDX["state"]] = float(result.state) if result is not None else 6.0
+            snapshot.commit()
+            view.join(timeout=2.0)
+            if view.is_alive():
+                view.terminate()
+    return result
+
+
 def run(
     config: Annotated[Optional[Path], typer.Option("--config", help="TOML configuration (ewrehab config init)")] = None,
     mode: Annotated[Optional[str], typer.Option(help="passive | active-assist | active | resistive")] = None,
@@ -61,9 +101,7 @@ def run(
     quiet: Annotated[bool, typer.Option("--quiet", help="no live view")] = False,
 ) -> None:
     """Run one training session on the configured backend (default: the embedded simulation)."""
-    from .runtime.session import Session
-    from .storage.index import SessionIndex
-    from .storage.paths import data_dir as resolve_data_dir, index_path, new_session_id, session_folder
+    from .storage.paths import data_dir as resolve_data_dir, new_session_id, session_folder
 
     if realtime not in (None, "on", "off"):
         raise UserInputError(f"--realtime must be on or off, got {realtime!r}")
@@ -78,43 +116,13 @@ def run(
     folder = session_folder(root, sid)
     console = Console()
     live = not quiet and sys.stdout.isatty()
-    shm = view = None
-    snapshot = None
-    if live:
-        shm = shared_memory.SharedMemory(create=True, size=NBYTES)
-        snapshot = Snapshot(shm.buf)
-    session = Session(cfg, folder, snapshot=snapshot, meta={"session_id": sid, "patient_id": cfg.session.patient_id})
-    index = SessionIndex(index_path(root))
-    index.begin(session_id=sid, patient_id=cfg.session.patient_id, joint=cfg.session.joint, mode=cfg.session.mode,
-                config=cfg.model_dump(mode="json"), folder=folder, started_at=now.timestamp())
-    handlers = {s: signal.signal(s, lambda n, _f: session.request_stop(signal.Signals(n).name))
-                for s in (signal.SIGINT, signal.SIGTERM)}
-    handlers[signal.SIGUSR1] = signal.signal(signal.SIGUSR1, lambda n, _f: session.request_estop("SIGUSR1"))
-    result = None
+    shm = shared_memory.SharedMemory(create=True, size=NBYTES) if live else None
     try:
-        if live:
-            view = mp.get_context("spawn").Process(target=view_main, args=(shm.name,), daemon=True)
-            view.start()
-            t_wait = time.monotonic() + VIEW_START_S  # let it finish starting before the clock does
-            while snapshot.a[IDX["view_ready"]] == 0.0 and view.is_alive() and time.monotonic() < t_wait:
-                time.sleep(0.02)
-        result = session.run()
+        result = _run_session(cfg, root, sid, folder, now, shm)
     finally:
-        for s, h in handlers.items():
-            signal.signal(s, h)
-        end_state = result.state.name.lower() if result is not None else "error"
-        index.end(sid, end_state=end_state, ended_at=time.time(),
-                  metrics={} if result is None else {**result.metrics, "timing": result.timing})
-        if view is not None:
-            a = snapshot.begin()
-            a[IDX["state"]] = float(result.state) if result is not None else 6.0
-            snapshot.commit()
-            view.join(timeout=2.0)
-            if view.is_alive():
-                view.terminate()
         if shm is not None:
-            del snapshot
-            shm.close()
+            with contextlib.suppress(BufferError):
+                shm.close()
             shm.unlink()
     _summary(console, result, folder, sid)
     if result.exit_code:

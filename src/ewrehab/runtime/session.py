@@ -209,7 +209,10 @@ class Session:
         self._cal_f = np.zeros((max(rest_n, self.cal_n[1]), 3))
         self._cal_q = np.zeros((rest_n, 3))
         self._cal_chain: IntentionChain | None = None
-        self._fit_thread: threading.Thread | None = None
+        self._job: threading.Thread | None = None
+        self._phase = "rest"
+        self._k_contr = 0
+        self._emg_peak = 0.0
         self._fitted: CompliantLoop | None = None
         self.force_models: dict[str, QuadraticForceModel] = {}
 
@@ -252,43 +255,68 @@ class Session:
     # -- calibration -------------------------------------------------------------------------
 
     def _calibrate_tick(self, t: float, emg: np.ndarray, f: np.ndarray, q: np.ndarray) -> None:
+        """Collect rest samples, then contraction samples; the fits run in :meth:`_background`
+        while the robot keeps holding, and the phase moves on once each is done."""
         rest_n, contr_n = self.cal_n
-        i = self._k_state
-        if i < rest_n:
+        ph = self._phase
+        if ph == "rest":
+            i = self._k_state
             self._cal_emg[i], self._cal_f[i], self._cal_q[i] = emg, f, q
-        elif i == rest_n:
-            self.writer.event(t, "calibration", f"tare and sEMG rest baseline from {rest_n} samples")
-            rest = (self._cal_emg[:rest_n].copy(), self._cal_f[:rest_n].copy(), self._cal_q.copy())
-            self._rest = rest
-            self._cal_chain = robot_chain(self.chain_config, self.geometry).fit_rest(*rest)
-            bias = ForceTorqueConverter(self.geometry).tare(rest[1], rest[2]).bias_
-            self.supervisor.set_force_params(pack_params(self.geometry, bias))
-            self._meas = self._cal_chain.layout["f_measured"]
-        if i >= rest_n and i - rest_n < contr_n:
-            k = i - rest_n
+            if i + 1 == rest_n:
+                self._phase = "rest fit"
+                self._background(self._fit_rest)
+        elif ph == "contractions":
+            k = self._k_contr
             out = self._cal_chain.step(emg, f_sensor=f, q=q)
             self._cal_emg[k] = emg
             self._cal_f[k] = out[self._meas]
-        if i == rest_n + contr_n and self._fit_thread is None:
-            self._fit_thread = threading.Thread(target=self._fit_worker, name="ewrehab-calibration-fit", daemon=True)
-            self._fit_thread.start()
-            if not self.cfg.session.realtime:
-                self._fit_thread.join()  # as fast as possible: deterministic, nothing to keep in time
-        if self._fitted is not None and self._fit_thread is not None and not self._fit_thread.is_alive():
+            self._k_contr = k + 1
+            if k + 1 == contr_n:
+                self._phase = "model fit"
+                self._background(self._fit)
+        if self._job is None or self._job.is_alive():
+            return
+        self._job = None
+        if self._phase == "rest fit":
+            self.writer.event(t, "calibration", f"tare and sEMG rest baseline from {rest_n} samples")
+            self.supervisor.set_force_params(self._ft_rest)
+            self._phase = "contractions" if contr_n else "model fit"
+            if not contr_n:
+                self._background(self._fit)
+        elif self._phase == "model fit":
+            if self._emg_peak > 0:
+                self.supervisor.set_emg_peak(self._emg_peak)
             self.loop = self._fitted
             self.loop.reset(self._hold.q)
+            self._phase = "done"
             self.sm.to(State.READY, t, "calibrated: " + (", ".join(
                 f"{k} R2 {m.r2_:.2f}" for k, m in self.force_models.items()) or "no sEMG force model"))
             self.sm.to(State.TRAINING, t, f"{self.cfg.session.mode} training of the {self.cfg.session.joint}")
             self._k_state = -1  # the tick's increment makes the first training tick 0
 
-    def _fit_worker(self) -> None:
-        if self.cfg.session.realtime:
-            realtime_setup(self.cfg.session.sched_fifo, -1, WORKER_PRIORITY)
-        self._fit()
+    def _background(self, fn) -> None:
+        """Run ``fn`` off the tick path: a worker thread (SCHED_FIFO below the loop) in real time;
+        at once when not real time (deterministic, nothing to keep in time)."""
+        def work() -> None:
+            if self.cfg.session.realtime:
+                realtime_setup(self.cfg.session.sched_fifo, -1, WORKER_PRIORITY)
+            fn()
+        self._job = threading.Thread(target=work, name=f"ewrehab-{fn.__name__.strip('_')}", daemon=True)
+        self._job.start()
+        if not self.cfg.session.realtime:
+            self._job.join()
+
+    def _fit_rest(self) -> None:
+        """Tare (chain and supervisor) and sEMG rest thresholds from the rest samples."""
+        rest_n = self.cal_n[0]
+        self._rest = (self._cal_emg[:rest_n].copy(), self._cal_f[:rest_n].copy(), self._cal_q.copy())
+        self._cal_chain = robot_chain(self.chain_config, self.geometry).fit_rest(*self._rest)
+        self._meas = self._cal_chain.layout["f_measured"]
+        bias = ForceTorqueConverter(self.geometry).tare(self._rest[1], self._rest[2]).bias_
+        self._ft_rest = pack_params(self.geometry, bias)
 
     def _fit(self) -> None:
-        """Fit the sEMG force models on the guided contractions (off the tick path) and build the loop."""
+        """Fit the sEMG force models on the guided contractions and build the training loop."""
         _, n = self.cal_n
         models: dict[str, QuadraticForceModel] = {}
         if n > 0:
@@ -300,7 +328,7 @@ class Session:
             elif joint == "radioulnar":
                 models["supinator"] = QuadraticForceModel("supinator", 1).fit(rms[:, 2], np.maximum(f[:, 2], 0.0))
                 models["pronator"] = QuadraticForceModel("pronator_teres", -1).fit(rms[:, 1], np.maximum(-f[:, 2], 0.0))
-            self.supervisor.set_emg_peak(float(np.max(np.abs(emg))))
+            self._emg_peak = float(np.max(np.abs(emg)))
         self.force_models = models
         chain = robot_chain(self.chain_config, self.geometry, models.get("biceps"), models.get("supinator"),
                             models.get("pronator")).fit_rest(*self._rest)
@@ -434,14 +462,27 @@ class Session:
     # -- the session -------------------------------------------------------------------------
 
     def _warm_up(self) -> None:
-        """Run every kernel once before the clock starts (numba loads its caches on first call)."""
-        chain = robot_chain(self.chain_config, self.geometry)
-        loop = self._loop(chain)
+        """Run every kernel of the tick and of the calibration once on throwaway objects before the
+        clock starts: numba compiles or loads its caches on a kernel's first call (0.1-1 s)."""
         z = np.zeros(3)
+        rng = np.random.default_rng(0)
+        n = max(self.cal_n[0], 700)
+        rest = (1e-5 * rng.standard_normal((n, 3)), np.ones((n, 3)), np.tile(self.q0, (n, 1)))
+        chain = robot_chain(self.chain_config, self.geometry).fit_rest(*rest)
+        ForceTorqueConverter(self.geometry).tare(rest[1], rest[2])
+        rms = self.chain_config.emg_rms(rest[0])
+        model = QuadraticForceModel("biceps", 1).fit(rms[:, 0], np.abs(rng.standard_normal(n)))
+        loop = self._loop(robot_chain(self.chain_config, self.geometry, model).fit_rest(*rest))
         loop.tick(z, z, self.q0, z, self.dt)
+        chain.step(z, f_sensor=z, q=self.q0)
         self.source.reset(self.q0)
+        self.controller.update(JointState(self.q0, z), Reference(self.q0, z, z), self.dt)
         self.controller.reset()
+        sup = Supervisor(self.supervisor.limits, self.dt, pack_params(self.geometry), self.dev.emg.n_channels)
+        sup.check_inputs(0.0, z, 0.0, True, z, 0.0, True, self.q0, z, 0.0, False, False)
+        sup.check_command(0.0, z)
         fill_tick_row(np.zeros(len(TICK_COLUMNS)), self._scalars, z, z, z, z, z, z, z, z, z, z)
+        put_sample(np.zeros(4), 0.0, z)
 
     def run(self) -> SessionResult:
         """Run the session to its end (training time, stop request or fault); always closes the recording."""

@@ -189,7 +189,7 @@ def fuse(
     from .experiments.metrics import evaluate_fusion, segments_from_events
     from .fusion.chain import FusedChannel, IntentionChain
     from .fusion.intention import detect_intention
-    from .io.recordings import load_recording
+    from .storage.export import load_recording_or_session as load_recording  # a file, or a recorded session
     from .sensing.emg_force import QuadraticForceModel
 
     model = QuadraticForceModel.load(model_path)
@@ -359,9 +359,17 @@ def reproduce(
     out.print(f"report: {index}")
 
 
+from .cli_runtime import register as _register_runtime  # noqa: E402  (needs app and user_errors)
+
+_register_runtime(app, user_errors)
+
+
 def main() -> None:
     """Console entry point."""
     app()
 
 
 from . import cli_sweep  # noqa: E402,F401  (registers `ewrehab sweep`)
+from .cli_sessions import register as _register_sessions  # noqa: E402
+
+_register_sessions(app, user_errors)

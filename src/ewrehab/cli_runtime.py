@@ -1,0 +1,149 @@
+"""Command line of the runtime: ``ewrehab run`` and ``ewrehab config init``.
+
+``run`` builds the configuration (file, then flags), records into the data folder, indexes the
+session, and shows a live view (rich, ~10 Hz) in a separate process that reads the tick's
+lock-free snapshot over shared memory, so rendering never holds the loop's interpreter lock.
+Keys in the view: ``e`` or space = e-stop, ``p`` = pause / resume. Ctrl-C and SIGTERM end the
+session through a safe stop; SIGUSR1 is an e-stop (a fault). Exit codes: 0 ended normally,
+2 bad input or configuration, 3 ended in a safety fault.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import multiprocessing as mp
+import os
+import signal
+import sys
+import time
+from datetime import datetime, timezone
+from multiprocessing import shared_memory
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+from rich.console import Console
+
+from .errors import UserInputError
+from .runtime.config import RunConfig, default_toml, load_config, with_overrides
+from .console_view import view_main
+from .runtime.snapshot import IDX, NBYTES, Snapshot
+
+VIEW_START_S = 10.0
+config_app = typer.Typer(add_completion=False, no_args_is_help=True, help="Session configuration files.")
+
+
+def _summary(console: Console, result, folder: Path, session_id: str) -> None:
+    tm = result.timing
+    console.print(f"session {session_id}: {result.state.name.lower()} ({result.reason})", highlight=False)
+    console.print(f"  recorded in {folder}", highlight=False)
+    console.print(f"  period error median {tm['median_us']:.1f} us, p99 {tm['p99_us']:.1f} us, "
+                  f"p99.9 {tm['p999_us']:.1f} us, max {tm['max_us']:.1f} us; overruns {tm['overruns']} "
+                  f"of {tm['ticks']} ticks; compute p99 {tm.get('compute_p99_us', float('nan')):.1f} us", highlight=False)
+    console.print(f"  scheduling: {result.realtime['sched']}; affinity {result.realtime['affinity']}", highlight=False)
+    m = result.metrics
+    console.print(f"  repetitions {m['repetitions']}, range reached {m['range_reached_deg']} deg, "
+                  f"time to safe stop {m['time_to_safe_stop_ms']:.1f} ms", highlight=False)
+    for f in result.faults:
+        console.print(f"  fault at {f['t_s']:.3f} s: {f['reason']}; safe stop in {f['time_to_safe_stop_ms']:.1f} ms",
+                      highlight=False)
+
+
+def _run_session(cfg: RunConfig, root: Path, sid: str, folder: Path, now: datetime, shm):
+    """Index, run and close one session (with the live view when ``shm`` is given); its result."""
+    from .runtime.session import Session
+    from .storage.index import SessionIndex
+    from .storage.paths import index_path
+
+    snapshot = Snapshot(shm.buf) if shm is not None else None
+    session = Session(cfg, folder, snapshot=snapshot, meta={"session_id": sid, "patient_id": cfg.session.patient_id})
+    index = SessionIndex(index_path(root))
+    index.begin(session_id=sid, patient_id=cfg.session.patient_id, joint=cfg.session.joint, mode=cfg.session.mode,
+                config=cfg.model_dump(mode="json"), folder=folder, started_at=now.timestamp())
+    handlers = {s: signal.signal(s, lambda n, _f: session.request_stop(signal.Signals(n).name))
+                for s in (signal.SIGINT, signal.SIGTERM)}
+    handlers[signal.SIGUSR1] = signal.signal(signal.SIGUSR1, lambda n, _f: session.request_estop("SIGUSR1"))
+    result = view = None
+    try:
+        if snapshot is not None:
+            view = mp.get_context("spawn").Process(target=view_main, args=(shm.name,), daemon=True)
+            view.start()
+            t_wait = time.monotonic() + VIEW_START_S  # let it finish starting before the clock does
+            while snapshot.a[IDX["view_ready"]] == 0.0 and view.is_alive() and time.monotonic() < t_wait:
+                time.sleep(0.02)
+        result = session.run()
+    finally:
+        for s, h in handlers.items():
+            signal.signal(s, h)
+        index.end(sid, end_state=result.state.name.lower() if result is not None else "error", ended_at=time.time(),
+                  metrics={} if result is None else {**result.metrics, "timing": result.timing})
+        index.close()
+        if view is not None:
+            a = snapshot.begin()
+            a[IDX["state"]] = float(result.state) if result is not None else 6.0
+            snapshot.commit()
+            view.join(timeout=2.0)
+            if view.is_alive():
+                view.terminate()
+    return result
+
+
+def run(
+    config: Annotated[Optional[Path], typer.Option("--config", help="TOML configuration (ewrehab config init)")] = None,
+    mode: Annotated[Optional[str], typer.Option(help="passive | active-assist | active | resistive")] = None,
+    joint: Annotated[Optional[str], typer.Option(help="elbow | wrist | radioulnar")] = None,
+    duration: Annotated[Optional[float], typer.Option(help="training time, s")] = None,
+    realtime: Annotated[Optional[str], typer.Option(help="on | off (as fast as possible)")] = None,
+    rate: Annotated[Optional[float], typer.Option(help="control rate, Hz")] = None,
+    patient: Annotated[Optional[str], typer.Option(help="pseudonymous patient id")] = None,
+    seed: Annotated[Optional[int], typer.Option(help="seed of the simulated subject")] = None,
+    data_dir: Annotated[Optional[Path], typer.Option("--data-dir", help="data folder")] = None,
+    quiet: Annotated[bool, typer.Option("--quiet", help="no live view")] = False,
+) -> None:
+    """Run one training session on the configured backend (default: the embedded simulation)."""
+    from .storage.paths import data_dir as resolve_data_dir, new_session_id, session_folder
+
+    if realtime not in (None, "on", "off"):
+        raise UserInputError(f"--realtime must be on or off, got {realtime!r}")
+    cfg = load_config(config) if config is not None else RunConfig()
+    cfg = with_overrides(cfg, {"session.mode": mode, "session.joint": joint, "session.duration_s": duration,
+                               "session.realtime": None if realtime is None else realtime == "on",
+                               "session.rate_hz": rate, "session.patient_id": patient, "backend.seed": seed})
+    root = resolve_data_dir(data_dir if data_dir is not None else (Path(cfg.session.data_dir)
+                                                                    if cfg.session.data_dir else None))
+    now = datetime.now(timezone.utc)
+    sid = new_session_id(now)
+    folder = session_folder(root, sid)
+    console = Console()
+    live = not quiet and sys.stdout.isatty()
+    shm = shared_memory.SharedMemory(create=True, size=NBYTES) if live else None
+    try:
+        result = _run_session(cfg, root, sid, folder, now, shm)
+    finally:
+        if shm is not None:
+            with contextlib.suppress(BufferError):
+                shm.close()
+            shm.unlink()
+    _summary(console, result, folder, sid)
+    if result.exit_code:
+        raise typer.Exit(result.exit_code)
+
+
+def config_init(
+    out: Annotated[Path, typer.Argument(help="where to write the configuration")] = Path("ewrehab.toml"),
+    force: Annotated[bool, typer.Option("--force", help="replace an existing file")] = False,
+) -> None:
+    """Write the default configuration, every field commented."""
+    if out.exists() and not force:
+        raise UserInputError(f"{out} exists (use --force to replace it)")
+    tmp = out.with_name(out.name + ".tmp")
+    tmp.write_text(default_toml(), encoding="utf-8")
+    os.replace(tmp, out)
+    Console().print(f"wrote {out}", highlight=False)
+
+
+def register(app: typer.Typer, user_errors) -> None:
+    """Add ``run`` and ``config init`` to the main app (errors through ``user_errors``: exit 2)."""
+    app.command("run")(user_errors(run))
+    config_app.command("init")(user_errors(config_init))
+    app.add_typer(config_app, name="config")

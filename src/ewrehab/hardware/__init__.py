@@ -1,0 +1,1 @@
+"""Hardware backends: the devices the runtime reads and drives (sEMG, handle force, drives)."""

@@ -336,6 +336,10 @@ def reproduce(
     out.print(f"report: {index}")
 
 
+from . import cli_hardware  # noqa: E402,F401  (registers stream-sim and devices)
+
+
 def main() -> None:
     """Console entry point."""
     app()
+

@@ -1,0 +1,15 @@
+"""These tests open LSL outlets and inlets: they run only inside loopback-only with the
+localhost-only LSL configuration (``tests/test_lsl.py`` starts them there)."""
+
+import os
+import socket
+
+import pytest
+
+INNER = os.environ.get("EWREHAB_LOOPBACK_INNER") == "1" and "LSLAPICFG" in os.environ
+if not INNER:
+    collect_ignore_glob = ["test_*.py"]
+else:
+    ifaces = sorted(name for _, name in socket.if_nameindex())  # this namespace's interfaces
+    if ifaces != ["lo"]:
+        pytest.exit(f"refusing to run LSL tests in a namespace with interfaces {ifaces}", returncode=4)

@@ -1,0 +1,156 @@
+"""CiA 402 drives over CANopen: the master (CanopenDrives) against simulated drive nodes that
+speak CANopen on a python-can virtual bus in this process (SDO, NMT, heartbeat, EMCY, PDO, SYNC)."""
+
+import math
+import time
+
+import canopen
+import numpy as np
+import pytest
+
+from can_drives import config, cycle, virtual_channel
+from ewrehab.errors import DeviceError, UserInputError
+from ewrehab.hardware import cia402 as C
+from ewrehab.hardware.base import DRIVE_FAULT, DRIVE_OK
+from ewrehab.hardware.canopen_drives import CanopenConfig, CanopenDrives, parse_node_ids
+from ewrehab.hardware.peers.cia402_drive import run_drives
+
+
+@pytest.fixture
+def bus():
+    """(channel, start drives(node_ids, **kw) -> list of SimDrive) on a fresh virtual bus."""
+    ch = virtual_channel()
+    net = canopen.Network()
+    net.connect(interface="virtual", channel=ch)
+    yield ch, lambda ids, **kw: run_drives(net, ids, **kw)
+    net.disconnect()
+
+
+def test_bring_up_and_cst_torque_moves_the_joints(bus):
+    ch, start = bus
+    sims = start([1, 3], per_node={3: {"quirky": True}})  # node 3: mode 0, other PDO maps, statusword bits 8-15 set
+    d = CanopenDrives(config(ch, node_ids=(1, None, 3), mode="cst"))
+    d.start()
+    try:
+        assert [n.identity["serial"] for n in d.nodes] == [0x1001, 0x1003]
+        assert all(n.identity["device_type"] & 0xFFFF == 402 for n in d.nodes)
+        assert d.nodes[1].statusword & 0xFF00 == 0xFF00 and C.state_of(d.nodes[1].statusword) == C.ENABLED
+        assert [s.mode for s in sims] == [C.MODE_CST, C.MODE_CST]  # node 3 started in mode 0
+        t, q, qd, tau = cycle(d, 0.4, tau=[1.0, 0.0, -0.5])
+        r = d.read()
+        assert r.status == DRIVE_OK, r.fault
+    finally:
+        d.stop()
+    # torque actual follows the command in SI units (0x6076 rated torque x gear, per mille quantised)
+    nm = 0.5 * 50 / 1000
+    assert abs(tau[-1, 0] - 1.0) <= nm and abs(tau[-1, 2] + 0.5) <= nm
+    assert q[-1, 0] > 0.1 and q[-1, 2] < -0.05 and q[-1, 1] == 0.0  # each joint moves its command's way
+    # position in joint rad from 0x608F increments and the gear: the master agrees with the drive's own state
+    assert abs(q[-1, 0] - sims[0].q) < 0.2 and qd[-1, 0] > 0
+    assert d.stop_states == {1: "quick stop active", 3: "quick stop active"}
+    assert all(s.node.nmt._state == 4 for s in sims)  # NMT stopped after the quick stop
+
+
+def test_csp_follows_the_position_target(bus):
+    ch, start = bus
+    sims = start([2], quirky=True)
+    d = CanopenDrives(config(ch, node_ids=(None, 2, None), mode="csp", heartbeat_ms=20))
+    d.start()
+    target = lambda t: np.array([0.0, 0.3 * math.sin(2 * math.pi * 1.0 * t), 0.0])  # noqa: E731
+    try:
+        t, q, qd, tau = cycle(d, 1.0, q_target=target)
+        assert d.read().status == DRIVE_OK, d.read().fault
+    finally:
+        d.stop()
+    assert sims[0].mode == C.MODE_CSP
+    late = t > 0.3
+    err = q[late, 1] - np.array([target(x)[1] for x in t[late]])
+    assert np.max(np.abs(err)) < 0.06  # the drive's 15 Hz position loop tracks a 1 Hz, 0.3 rad sine
+    assert np.ptp(q[late, 1]) > 0.4
+    stats = d.sync_period_stats()
+    assert stats["n"] == d.syncs - 1 and stats["median_us"] > 0
+
+
+def test_drive_fault_is_latched_with_node_and_emcy_code(bus):
+    ch, start = bus
+    sims = start([1, 2], per_node={2: {"fault_at_s": 0.15}})
+    d = CanopenDrives(config(ch, node_ids=(1, 2, None), mode="cst"))
+    d.start()
+    try:
+        t, *_ = cycle(d, 2.0, tau=[0.2, 0.2, 0.0])
+        r = d.read()
+        assert r.status == DRIVE_FAULT
+        assert r.fault.startswith("node 2 (wrist): EMCY 0x2310")
+        assert sims[1].fault_time is not None and d.fault_time > sims[1].fault_time
+        assert t[-1] < 1.9  # detected within the run, not at its end
+        cycle(d, 0.05, stop_on_fault=False)  # still DRIVE_FAULT: nothing resets it by itself
+        assert d.read().status == DRIVE_FAULT and C.state_of(sims[1].statusword()) == C.FAULT
+    finally:
+        d.stop()
+    assert d.stop_states == {1: "quick stop active", 2: "fault"}
+    # a drive still in fault is not brought up again: the reset is the operator's deliberate act
+    d2 = CanopenDrives(config(ch, node_ids=(1, 2, None)))
+    with pytest.raises(DeviceError, match=r"node 2 \(wrist\): state machine: drive in fault .*error code 0x2310.*--fault-reset"):
+        d2.start()
+    assert d2.fault_reset() == ["node 2 (wrist): fault reset, now switch on disabled (statusword 0x0240)"]
+    d2._disconnect()
+    d3 = CanopenDrives(config(ch, node_ids=(1, 2, None)))
+    d3.start()
+    d3.stop()
+
+
+def test_silent_node_is_a_fault(bus):
+    ch, start = bus
+    start([1], silent_at_s=0.1)
+    d = CanopenDrives(config(ch, node_ids=(1, None, None), tpdo_timeout_syncs=20, heartbeat_ms=200))
+    d.start()
+    try:
+        t, *_ = cycle(d, 2.0)
+        r = d.read()
+    finally:
+        d.stop()
+    assert r.status == DRIVE_FAULT
+    assert r.fault.startswith("node 1 (elbow): no TPDO for 21 SYNC periods (limit 20)")
+    assert 0.1 < t[-1] < 1.9  # after the node fell silent, within the run
+
+
+def test_heartbeat_loss_is_a_fault(bus):
+    ch, start = bus
+    sims = start([1])
+    d = CanopenDrives(config(ch, node_ids=(1, None, None), heartbeat_ms=20))
+    d.start()
+    try:
+        cycle(d, 0.1)
+        sims[0].node.nmt.stop_heartbeat()  # the drive still answers PDOs, its heartbeat stops
+        t, *_ = cycle(d, 1.0)
+        r = d.read()
+    finally:
+        d.stop()
+    assert r.status == DRIVE_FAULT and r.fault.startswith("node 1 (elbow): heartbeat lost")
+    assert t[-1] < 0.9
+
+
+def test_node_that_never_boots_names_node_and_step(bus):
+    ch, start = bus
+    start([1, 2], per_node={2: {"boots": False}})
+    d = CanopenDrives(config(ch, node_ids=(1, 2, None), bootup_timeout_s=0.3))
+    with pytest.raises(DeviceError, match=r"^node 2 \(wrist\): NMT reset communication: no boot-up message within 0.3 s"):
+        d.start()
+    assert d.network is None  # the bus is closed again
+
+
+def test_config_errors_are_one_line():
+    assert parse_node_ids("1,2,3") == (1, 2, 3)
+    assert parse_node_ids("4") == (4, None, None)
+    assert parse_node_ids("1,,3") == (1, None, 3)
+    for bad in ("1,2,3,4", "a", "1;2"):
+        with pytest.raises(UserInputError):
+            parse_node_ids(bad)
+    with pytest.raises(UserInputError, match="node ids must be distinct"):
+        CanopenConfig(node_ids=(1, 1, None))
+    with pytest.raises(UserInputError, match="at least one joint"):
+        CanopenConfig(node_ids=(None, None, None))
+    with pytest.raises(UserInputError, match="interface"):
+        CanopenConfig(interface="carrier-pigeon")
+    with pytest.raises(DeviceError, match="CAN bus socketcan:vcan9: cannot open"):
+        CanopenDrives(CanopenConfig(interface="socketcan", channel="vcan9")).start()

@@ -29,13 +29,14 @@ def lsl_env(tmp_path: Path) -> dict[str, str]:
     return {**os.environ, "LSLAPICFG": str(cfg), "EWREHAB_LOOPBACK_INNER": "1"}
 
 
-def run_inner_pytest(tmp_path: Path, target: str, timeout_s: float = 240) -> subprocess.CompletedProcess:
+def run_inner_pytest(tmp_path: Path, target: str, timeout_s: float = 240, extra_env: dict | None = None) -> subprocess.CompletedProcess:
     """``python -m pytest TARGET`` inside loopback-only with the LSL config; fails the calling test
     with the inner output when the inner run fails."""
     wrapper = require_loopback_only()
     cmd = [str(wrapper), sys.executable, "-m", "pytest", "-o", "addopts=", "-q", "-p", "no:cacheprovider", "-p", "no:xdist",
            str(REPO / target)]
-    r = subprocess.run(cmd, cwd=REPO, env=lsl_env(tmp_path), capture_output=True, text=True, timeout=timeout_s)
+    r = subprocess.run(cmd, cwd=REPO, env={**lsl_env(tmp_path), **(extra_env or {})}, capture_output=True, text=True,
+                       timeout=timeout_s)
     if r.returncode != 0:
         pytest.fail(f"inner run of {target} failed (rc {r.returncode}):\n{r.stdout[-6000:]}\n{r.stderr[-3000:]}")
     return r

@@ -130,6 +130,7 @@ class _Node:
         self.tpdo_t = 0.0
         self.tpdo_sync = 0  # SYNCs sent when both TPDOs had last arrived
         self._got = 0
+        self.max_lag = 0  # most SYNCs seen sent since the node's last complete TPDO pair
         self.emcy: list[tuple[float, int, int]] = []  # (time, code, error register)
         self.identity: dict[str, int] = {}
         self.per_rad = self.nm_per_permille = 1.0
@@ -387,7 +388,10 @@ class CanopenDrives(Drives):
             return f"{n.name}: heartbeat lost (none for {1e3 * (now - n.hb_t):.0f} ms, timeout {1e3 * self._hb_timeout:.0f} ms)"
         if n.hb_state != 5:
             return f"{n.name}: NMT state {n.hb_state} instead of operational"
-        if self.syncs - n.tpdo_sync > self.cfg.tpdo_timeout_syncs:
+        lag = self.syncs - n.tpdo_sync
+        if lag > n.max_lag:
+            n.max_lag = lag
+        if lag > self.cfg.tpdo_timeout_syncs:
             return f"{n.name}: no TPDO for {self.syncs - n.tpdo_sync} SYNC periods (limit {self.cfg.tpdo_timeout_syncs})"
         return ""
 

@@ -7,7 +7,9 @@ fault, and a joint with inertia, viscous damping and Coulomb friction behind a g
 
 Units as a real drive: position in encoder increments (0x608F), velocity in increments/s,
 torque in per mille of the rated motor torque (0x6076, mN*m). In CSP the drive closes its own
-PD position loop (``bandwidth_hz``) at 4 kHz between SYNCs.
+PD position loop (``bandwidth_hz``) at 2 kHz between SYNCs. Each SYNC advances the drive by
+the communication cycle period the master wrote to 0x1006 (as a drive's clock locked to SYNC
+does), or by the measured interval when that is 0.
 
 Variants for tests: ``quirky`` starts in mode 0, with other PDO maps (event-driven TPDO of
 statusword+torque, RPDO of controlword+target velocity) and statusword bits 8-15 set;
@@ -60,7 +62,8 @@ class SimDrive:
         self._layouts: dict[str, list] = {}
         self._rpdo_cobs: list[int] = []
         self.mode = 0
-        self._units, self._limit = (1.0, 1.0), 0.0
+        self._units, self._limit, self._period = (1.0, 1.0), 0.0, 0.0
+        self._tpdos = None
         if not boots:
             return
         od = canopen.import_od(str(C.EDS), node_id)
@@ -125,6 +128,7 @@ class SimDrive:
                 self._controlword(struct.unpack("<H", data)[0])
         elif 0x1400 <= index < 0x1C00:
             self._layouts.clear()
+            self._tpdos = None
 
     # --- NMT ----------------------------------------------------------------------------------
     def _boot(self, everything: bool = True) -> None:
@@ -244,7 +248,7 @@ class SimDrive:
                 return
             if self.node.nmt._state != 5:
                 return
-            dt = min(now - self.sync_times[-1], 0.05) if self.sync_times else 0.001
+            dt = self._period or (min(now - self.sync_times[-1], 0.05) if self.sync_times else 0.001)
             self.sync_times.append(now)
             self.syncs += 1
             if C.CONTROLWORD in self.rx:
@@ -258,7 +262,7 @@ class SimDrive:
     def _step(self, dt: float) -> None:
         per_rad, nm = self._units
         limit = self._limit
-        n_sub = max(1, int(math.ceil(dt / 0.00025)))
+        n_sub = max(1, int(math.ceil(dt / 0.0005)))
         h = dt / n_sub
         mode = self.mode
         for _ in range(n_sub):
@@ -278,12 +282,13 @@ class SimDrive:
             self.tau = tau
 
     def _send_tpdos(self) -> None:
-        for cob, trans, entries in self._layout(C.TPDO_COM, C.TPDO_MAP):
-            if not 1 <= trans <= 240 or self.syncs % trans:
-                continue
-            payload = b"".join(struct.pack("<" + (_FMT[bits].upper() if index in _UNSIGNED else _FMT[bits]),
-                                           self._value(index)) for index, sub, bits in entries)
-            self.network.send_message(cob, payload)
+        if self._tpdos is None:
+            self._tpdos = [(cob, trans, struct.Struct("<" + "".join(
+                (_FMT[bits].upper() if index in _UNSIGNED else _FMT[bits]) for index, _, bits in entries)),
+                [index for index, _, _ in entries]) for cob, trans, entries in self._layout(C.TPDO_COM, C.TPDO_MAP)]
+        for cob, trans, packer, indices in self._tpdos:
+            if 1 <= trans <= 240 and self.syncs % trans == 0:
+                self.network.send_message(cob, packer.pack(*[self._value(i) for i in indices]))
 
     def _value(self, index: int) -> int:
         live = self._on_read(index, 0, None)
@@ -293,8 +298,10 @@ class SimDrive:
         """Called on NMT start: take the units and PDO maps as now configured."""
         with self._lock:
             self._layouts.clear()
+            self._tpdos = None
             self._units = self._counts()
             self._limit = self._get(C.MAX_TORQUE) * self._units[1]
+            self._period = self._get(C.SYNC_PERIOD) * 1e-6  # the cycle the master configured (0: measure)
             self._subscribe_rpdos()
 
 

@@ -136,7 +136,7 @@ def test_stream_sim_publishes_the_virtual_subject():
         force = LSLForceSensor(LSLStreamConfig(name="sim-force", type="Force", resolve_timeout_s=10))
         emg.start()
         force.start()
-        names = {s["name"] for s in list_streams(2.0)}
+        names = {s["name"] for _ in range(3) for s in list_streams(1.0)}  # one resolve round may miss a stream
         x, t, _ = _read_until(emg, 500)
         f, _, _ = _read_until(force, 500)
     finally:

@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import sys
 from typing import Annotated
 
 import typer
@@ -25,9 +26,13 @@ def stream_sim(
 
     if not (rate_hz > 0 and duration > 0):
         raise UserInputError("--rate-hz and --duration must be positive")
-    out.print(f"streaming {emg_name or '-'} / {force_name or '-'} at {rate_hz:g} Hz for {duration:g} s (Ctrl-C ends)")
+    def ready():
+        out.print(f"streaming {emg_name or '-'} / {force_name or '-'} at {rate_hz:g} Hz for {duration:g} s (Ctrl-C ends)")
+        sys.stdout.flush()
+
     try:
-        n = stream_subject(seed, rate_hz, duration, emg_name=emg_name or None, force_name=force_name or None)
+        n = stream_subject(seed, rate_hz, duration, emg_name=emg_name or None, force_name=force_name or None,
+                           on_ready=ready)
     except KeyboardInterrupt:
         return
     out.print(f"pushed {n} samples per stream")

@@ -132,6 +132,7 @@ def test_stream_sim_publishes_the_virtual_subject():
     p = subprocess.Popen([str(Path(sys.executable).with_name("ewrehab")), "stream-sim", "--duration", "3", "--rate-hz", "1000",
                           "--emg-name", "sim-emg", "--force-name", "sim-force"], stdout=subprocess.PIPE, text=True)
     try:
+        assert p.stdout.readline().startswith("streaming sim-emg / sim-force")  # its outlets exist
         emg = LSLEMGSource(LSLStreamConfig(name="sim-emg", type="EMG", resolve_timeout_s=10))
         force = LSLForceSensor(LSLStreamConfig(name="sim-force", type="Force", resolve_timeout_s=10))
         emg.start()

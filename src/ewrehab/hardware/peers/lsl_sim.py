@@ -24,9 +24,9 @@ def _outlet(name: str, type_: str, labels, unit: str, rate_hz: float, source_id:
 
 def stream_subject(seed: int = 0, rate_hz: float = 1000.0, duration_s: float = 60.0, block_ms: float = 10.0,
                    emg_name: str | None = "ewrehab-sim-emg", force_name: str | None = "ewrehab-sim-force",
-                   on_block=None) -> int:
+                   on_ready=None) -> int:
     """Publish ``duration_s`` of the subject at ``rate_hz`` in blocks of ``block_ms``; returns the
-    samples pushed per stream. ``on_block(n_pushed)`` is called after each block."""
+    samples pushed per stream. ``on_ready()`` is called once the outlets exist."""
     pylsl = _pylsl()
     subject = VirtualSubject(seed)
     subject.start(rate_hz)
@@ -35,6 +35,9 @@ def stream_subject(seed: int = 0, rate_hz: float = 1000.0, duration_s: float = 6
     force = _outlet(force_name, "Force", FORCE_AXES, "N", rate_hz, f"ewrehab-sim-{seed}-force") if force_name else None
     n_block = max(1, int(round(block_ms * 1e-3 * rate_hz)))
     n_total = int(round(duration_s * rate_hz))
+    subject.process_block(0)  # compile the kernels before the clock starts
+    if on_ready is not None:
+        on_ready()
     t0 = pylsl.local_clock()
     pushed = 0
     while pushed < n_total:
@@ -49,6 +52,4 @@ def stream_subject(seed: int = 0, rate_hz: float = 1000.0, duration_s: float = 6
         if force is not None:
             force.push_chunk(np.ascontiguousarray(rec.force_sensor, dtype=np.float32), t_last)
         pushed += n
-        if on_block is not None:
-            on_block(pushed)
     return pushed

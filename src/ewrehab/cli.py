@@ -336,6 +336,10 @@ def reproduce(
     out.print(f"report: {index}")
 
 
+from .cli_runtime import register as _register_runtime  # noqa: E402  (needs app and user_errors)
+
+_register_runtime(app, user_errors)
+
 from . import cli_hardware  # noqa: E402,F401  (registers stream-sim and devices)
 
 

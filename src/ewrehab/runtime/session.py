@@ -16,6 +16,7 @@ and controller objects.
 from __future__ import annotations
 
 import math
+import sys
 import threading
 import time
 from collections.abc import Sequence
@@ -38,6 +39,7 @@ from ..plant.dynamics import PlantParams, nominal_model
 from ..safety.supervisor import (F_EXTERNAL, F_OVERRUN, F_WRITER, FAULTS, W_CLIP, WARNINGS, Supervisor,
                                  describe)
 from ..sensing.emg_force import QuadraticForceModel
+from ..sensing.force_torque import ForceTorqueConverter, pack_params
 from ..storage.session_file import SessionWriter, StreamSpec
 from .clock import TickClock, frozen_gc, realtime_restore, realtime_setup
 from .config import RunConfig
@@ -56,6 +58,9 @@ TICK_UNITS = ("s", "us", "", "", "", "", "us") + tuple(u for u in ("rad", "rad/s
                                                                      "N*m", "N*m", "N", "N") for _ in JOINTS)
 N_SCALARS = 7
 EXIT_OK, EXIT_FAULT = 0, 3
+#: While a real-time session runs, another thread (the writer, the calibration fit) holds the
+#: interpreter lock at most this long before the loop can take it back (Python's default: 5 ms).
+SWITCH_INTERVAL_S = 2e-4
 
 
 @njit(cache=True, nogil=True)
@@ -163,7 +168,8 @@ class Session:
         self.robot = SimRobot(s.joint, self.q0, self.clock.now, seed=cfg.backend.seed, plant_params=self.plant_params,
                               faults=faults)
         self.dev = self.robot.backend
-        self.supervisor = Supervisor(cfg.safety_limits(), self.dt, self.dev.emg.n_channels)
+        self.supervisor = Supervisor(cfg.safety_limits(), self.dt, pack_params(self.plant_params.geometry),
+                                     self.dev.emg.n_channels)
         self.controller = _controller(cfg, self.plant_params)
         self.chain_config = ChainConfig(fs_hz=s.rate_hz, gain=cfg.gains.fusion_gain, min_duration_ms=20.0)
         self.geometry = self.plant_params.geometry
@@ -220,7 +226,7 @@ class Session:
         return self.admittance
 
     def _loop(self, chain: IntentionChain) -> CompliantLoop:
-        return CompliantLoop(chain, self.source, self.controller, {self.j: self.j}, self.cfg.gains.deadband_n)
+        return CompliantLoop(chain, self.source, self.controller, {self.j: self.j}, self.cfg.gains.deadband_n, self.q0)
 
     # -- requests (any thread, signal handlers) -----------------------------------------------
 
@@ -255,6 +261,8 @@ class Session:
             rest = (self._cal_emg[:rest_n].copy(), self._cal_f[:rest_n].copy(), self._cal_q.copy())
             self._rest = rest
             self._cal_chain = robot_chain(self.chain_config, self.geometry).fit_rest(*rest)
+            bias = ForceTorqueConverter(self.geometry).tare(rest[1], rest[2]).bias_
+            self.supervisor.set_force_params(pack_params(self.geometry, bias))
             self._meas = self._cal_chain.layout["f_measured"]
         if i >= rest_n and i - rest_n < contr_n:
             k = i - rest_n
@@ -437,22 +445,41 @@ class Session:
             for dev in self.dev.devices():
                 dev.start()
             self._warm_up()
+            switch = sys.getswitchinterval()
             with frozen_gc():
                 if cfg.session.realtime:
                     rt = realtime_setup(cfg.session.sched_fifo, cfg.session.cpu)
+                    sys.setswitchinterval(SWITCH_INTERVAL_S)
                 self.writer.event(0.0, "realtime", f"{rt['sched']}; affinity {rt['affinity']}")
                 try:
                     self.clock.start()
                     self.sm.to(State.CALIBRATING, 0.0, "session start")
                     while self._safe_ticks < self.hold_after_n:
                         self.tick(self.clock.wait())
+                except BaseException as e:
+                    self._abort(e)
+                    raise
                 finally:
                     if cfg.session.realtime:
                         realtime_restore()
+                        sys.setswitchinterval(switch)
         finally:
             for dev in self.dev.devices():
                 dev.stop()
         return self._finish(rt)
+
+    def _abort(self, exc: BaseException) -> None:
+        """An error inside the loop: brakes on, zero torque, and the recording closed with the error."""
+        t = self.clock.now()
+        try:
+            self.dev.drives.brake(True)
+            self.dev.drives.write(self._zero3)
+        finally:
+            reason = f"error: {type(exc).__name__}: {' '.join(str(exc).split())}"
+            self.writer.event(t, "error", reason)
+            self.writer.close({"end_state": "error", "reason": reason, "timing": self.clock.stats(),
+                               "transitions": [{"t_s": tr.t_s, "from": tr.src.name.lower(), "to": tr.dst.name.lower(),
+                                                "reason": tr.reason} for tr in self.sm.history]})
 
     def _finish(self, rt: dict) -> SessionResult:
         sup, t = self.supervisor, self.clock.now()

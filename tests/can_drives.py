@@ -32,7 +32,7 @@ def cycle(drives: CanopenDrives, seconds: float, tau=None, q_target=None, period
         if stop_on_fault and r.status != DRIVE_OK:
             break
         if q_target is not None:
-            drives.set_position_target(q_target(t))
+            drives.reference(q_target(t))
         drives.write(np.zeros(3) if tau is None else np.asarray(tau(t) if callable(tau) else tau, dtype=float))
         k += 1
         deadline = t0 + k * period_s

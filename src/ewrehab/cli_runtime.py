@@ -124,6 +124,15 @@ def run(
     seed: Annotated[Optional[int], typer.Option(help="seed of the simulated subject")] = None,
     data_dir: Annotated[Optional[Path], typer.Option("--data-dir", help="data folder")] = None,
     quiet: Annotated[bool, typer.Option("--quiet", help="no live view")] = False,
+    emg: Annotated[Optional[str], typer.Option(help="sEMG: sim | lsl:NAME | none")] = None,
+    force: Annotated[Optional[str], typer.Option(help="handle force: sim | lsl:NAME | netft:HOST[:PORT] | none")] = None,
+    drives: Annotated[Optional[str], typer.Option(help="drives: sim | canopen")] = None,
+    emg_unit: Annotated[Optional[str], typer.Option(help="unit of the LSL sEMG (V, mV, uV), overriding the stream's")] = None,
+    can_interface: Annotated[Optional[str], typer.Option(help="python-can interface (socketcan, pcan, kvaser, udp_multicast, virtual, ...)")] = None,
+    can_channel: Annotated[Optional[str], typer.Option(help="python-can channel (can0, PCAN_USBBUS1, ...)")] = None,
+    can_bitrate: Annotated[Optional[int], typer.Option(help="CAN bitrate, bit/s")] = None,
+    node_ids: Annotated[Optional[str], typer.Option(help="CANopen node ids elbow,wrist,radioulnar (1,2,3; 1 for one joint)")] = None,
+    drive_mode: Annotated[Optional[str], typer.Option(help="cst | csp")] = None,
 ) -> None:
     """Run one training session on the configured backend (default: the embedded simulation)."""
     from .runtime.session import Session
@@ -135,7 +144,9 @@ def run(
     cfg = load_config(config) if config is not None else RunConfig()
     cfg = with_overrides(cfg, {"session.mode": mode, "session.joint": joint, "session.duration_s": duration,
                                "session.realtime": None if realtime is None else realtime == "on",
-                               "session.rate_hz": rate, "session.patient_id": patient, "backend.seed": seed})
+                               "session.rate_hz": rate, "session.patient_id": patient, "backend.seed": seed,
+                               **_device_overrides(emg, force, drives, emg_unit, can_interface, can_channel,
+                                                   can_bitrate, node_ids, drive_mode)})
     root = resolve_data_dir(data_dir if data_dir is not None else (Path(cfg.session.data_dir)
                                                                     if cfg.session.data_dir else None))
     now = datetime.now(timezone.utc)
@@ -180,6 +191,18 @@ def run(
     _summary(console, result, folder, sid)
     if result.exit_code:
         raise typer.Exit(result.exit_code)
+
+
+def _device_overrides(emg, force, drives, emg_unit, can_interface, can_channel, can_bitrate, node_ids, drive_mode):
+    """The device flags as configuration fields (docs/hardware.md)."""
+    ids = None
+    if node_ids is not None:
+        from .hardware.canopen_drives import parse_node_ids
+
+        ids = tuple(n or 0 for n in parse_node_ids(node_ids))
+    return {"backend.emg": emg, "backend.force": force, "backend.robot": drives, "backend.emg_unit": emg_unit,
+            "backend.can_interface": can_interface, "backend.can_channel": can_channel,
+            "backend.can_bitrate": can_bitrate, "backend.node_ids": ids, "backend.drive_mode": drive_mode}
 
 
 def config_init(

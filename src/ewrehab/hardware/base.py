@@ -86,6 +86,10 @@ class Drives(Device):
     def brake(self, engaged: bool) -> None:
         """Engage (True) or release the joint brakes."""
 
+    def reference(self, q_rad: np.ndarray) -> None:
+        """The tick's joint position reference (3,) rad, for drives that close their own position
+        loop (CANopen CSP); drives commanded by torque ignore it."""
+
 
 class EStop(Device):
     """The emergency-stop input."""

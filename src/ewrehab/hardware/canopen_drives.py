@@ -152,6 +152,7 @@ class CanopenDrives(Drives):
         self._hb_timeout = cfg.heartbeat_ms * 1e-3 * cfg.heartbeat_timeout_factor
         self._target_q = np.zeros(3)
         self.fault_time: float | None = None
+        self._node_info: dict = {}
 
     # --- bring-up -----------------------------------------------------------------------------
     def open(self) -> None:
@@ -186,7 +187,7 @@ class CanopenDrives(Drives):
         except BaseException:
             self._disconnect()
             raise
-        self.reading.status, self.reading.fault = DRIVE_OK, ""
+        self.reading.status, self.reading.fault, self.reading.brake = DRIVE_OK, "", False
         t = time.monotonic()
         for n in self.nodes:
             n.tpdo_t, n.tpdo_sync = t, 0
@@ -395,9 +396,11 @@ class CanopenDrives(Drives):
             return f"{n.name}: no TPDO for {self.syncs - n.tpdo_sync} SYNC periods (limit {self.cfg.tpdo_timeout_syncs})"
         return ""
 
-    def set_position_target(self, q_rad: np.ndarray) -> None:
-        """CSP: the joint positions (3,) rad the drives' own loops follow from the next write."""
-        self._target_q[:] = q_rad
+    def reference(self, q_rad: np.ndarray) -> None:
+        """CSP: the joint positions (3,) rad the drives' own loops follow from the next write
+        (held where they are once stopping)."""
+        if not self._stopping:
+            self._target_q[:] = q_rad
 
     def write(self, tau_nm: np.ndarray) -> None:
         """CST: joint torques (3,) N*m; CSP: the position target (``set_position_target``) - then SYNC."""
@@ -424,6 +427,7 @@ class CanopenDrives(Drives):
         disable: power stage off, the drive's brake logic holds) from the next write on."""
         if engaged and not self._stopping:
             self._stopping = True
+            self.reading.brake = True
             if self.mode == "csp":
                 self._target_q[:] = self.reading.q
 
@@ -435,6 +439,14 @@ class CanopenDrives(Drives):
             return {"n": 0}
         return {"n": int(d.size), "median_us": float(np.median(d)), "p99_us": float(np.percentile(d, 99)),
                 "max_us": float(d.max()), "mean_error_us": float(d.mean() - self.cfg.sync_period_s * 1e6)}
+
+    def stats(self) -> dict:
+        """SYNC period statistics, the largest TPDO lag, identities, the stop states and the
+        fault reason, for the session record."""
+        return {"sync_period": self.sync_period_stats(), "reason": self.reading.fault,
+                "nodes": {n.id: {"joint": JOINTS[n.joint], "identity": n.identity, "max_tpdo_lag_syncs": n.max_lag}
+                          for n in self.nodes} or self._node_info,
+                "stop_states": getattr(self, "stop_states", {})}
 
     def fault_reset(self) -> list[str]:
         """The operator's deliberate fault reset: a controlword bit-7 rising edge (by SDO) on
@@ -464,6 +476,8 @@ class CanopenDrives(Drives):
             if all(C.state_of(n.statusword) in want and n.tpdo_sync >= self.syncs - 2 for n in self.nodes):
                 break
         self.stop_states = {n.id: C.STATE_NAMES[C.state_of(n.statusword)] for n in self.nodes}
+        self._node_info = {n.id: {"joint": JOINTS[n.joint], "identity": n.identity, "max_tpdo_lag_syncs": n.max_lag}
+                           for n in self.nodes}
         for n in self.nodes:
             n.remote.nmt.send_command(0x02)
         self._disconnect()

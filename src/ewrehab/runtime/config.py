@@ -19,6 +19,7 @@ from pydantic import BaseModel, Field, model_validator
 from ..errors import UserInputError
 from ..joints import JOINTS
 from ..safety.limits import SafetyLimits
+from ..hardware.select import BackendSection
 from ..validated import ValidatedModel
 
 Mode = Literal["passive", "active-assist", "active", "resistive"]
@@ -36,13 +37,6 @@ class SessionSection(ValidatedModel):
     data_dir: str = ""
     sched_fifo: bool = True
     cpu: int = Field(-1, ge=-1)
-
-
-class BackendSection(ValidatedModel):
-    robot: Literal["sim"] = "sim"
-    emg: Literal["sim"] = "sim"
-    force: Literal["sim"] = "sim"
-    seed: int = Field(0, ge=0)
 
 
 class RangeSection(ValidatedModel):
@@ -200,8 +194,18 @@ _COMMENTS = {
     "session.data_dir": "empty: --data-dir, else $EWREHAB_DATA, else the user data folder",
     "session.sched_fifo": "try SCHED_FIFO (reported when not permitted)",
     "session.cpu": "pin the loop to this CPU; -1 = no affinity",
-    "backend": "hardware backends (only the simulated robot and subject here)",
+    "backend": "devices: each input on its own (docs/hardware.md)",
+    "backend.robot": "the drives: sim | canopen",
+    "backend.emg": "auto | sim | lsl:NAME | none (auto: sim on the simulated robot, none on drives; none: passive only)",
+    "backend.force": "auto | sim | lsl:NAME | netft:HOST[:PORT] | none",
     "backend.seed": "seed of the simulated subject and sensor noise",
+    "backend.emg_unit": "unit of the LSL sEMG, overriding the stream's (V, mV, uV); empty: the stream's",
+    "backend.can_channel": "empty: the interface's usual first channel",
+    "backend.node_ids": "CANopen node id per joint (elbow, wrist, radioulnar); 0: no drive",
+    "backend.drive_mode": "cst (torque from the controller) | csp (the reference to the drive's position loop)",
+    "backend.encoder_increments_per_rev": "0: read 0x608F from the drive",
+    "backend.rated_torque_nm": "0: read 0x6076 from the drive",
+    "backend.drive_stop": "at the end and on a fault: quick_stop | disable, then NMT stop",
     "range": "training range per joint, degrees (the admittance limits; passive moves end to end)",
     "calibration": "calibrating: tare + sEMG rest baseline, then guided contractions for the force model",
     "calibration.rest_s": "rest at the start pose for the tare and the sEMG baseline, s",

@@ -33,6 +33,7 @@ from ..control.reference import AssistedRepetitions, MinimumJerkRepetitions, Res
 from ..control.types import JointState, Reference
 from ..fusion.chain import ChainConfig, IntentionChain, robot_chain
 from ..hardware.base import DRIVE_OK
+from ..hardware.select import build_backend, check_mode
 from ..hardware.sim import SimFault, SimRobot
 from ..joints import JOINTS
 from ..plant.dynamics import PlantParams, nominal_model
@@ -167,7 +168,8 @@ class Session:
         self.plant_params = PlantParams(fs_hz=s.rate_hz)
         self.robot = SimRobot(s.joint, self.q0, self.clock.now, seed=cfg.backend.seed, plant_params=self.plant_params,
                               faults=faults)
-        self.dev = self.robot.backend
+        check_mode(cfg.backend, s.mode, s.realtime)
+        self.dev = build_backend(cfg.backend, self.robot.backend, s.rate_hz, self.clock.now)
         self.supervisor = Supervisor(cfg.safety_limits(), self.dt, pack_params(self.plant_params.geometry),
                                      self.dev.emg.n_channels)
         self.controller = _controller(cfg, self.plant_params)
@@ -355,12 +357,13 @@ class Session:
             self._on_trip(t, d.fault if d.status != DRIVE_OK else "")
         if sup.brake and not d.brake:
             dev.drives.brake(True)
+        lp = self.loop
+        ref = lp.ref if self.sm.state is State.TRAINING else self._hold
+        dev.drives.reference(ref.q)
         dev.drives.write(cmd)
         # record
         if tau is not None:
             self._tau_ctrl[:] = tau
-        lp = self.loop
-        ref = lp.ref if self.sm.state is State.TRAINING else self._hold
         sc = self._scalars
         sc[0], sc[1], sc[2], sc[3], sc[4], sc[5] = (t, self.clock.late_s * 1e6, float(self.sm.state), sup.faults,
                                                     sup.warnings, lp.force_only)
@@ -370,15 +373,25 @@ class Session:
         fill_tick_row(self._tick_buf.next_row(), sc, d.q, d.qd, ref.q, ref.qd, self._tau_ctrl, cmd, d.tau,
                       lp.tau_h, lp.fused, lp.measured)
         if emg_new:
-            put_sample(self._emg_buf.next_row(), e.t_s, e.x)
+            self._record(self._emg_buf, dev.emg, e)
         if f_new:
-            put_sample(self._force_buf.next_row(), f.t_s, f.x)
+            self._record(self._force_buf, dev.force, f)
         self.writer.poll(t)
         self._n += 1
         if self.snapshot is not None and self._n % 10 == 0:
             self._publish(t, d.q, ref.q, sc[6])
         if sup.safe:
             self._safe_ticks += 1
+
+    @staticmethod
+    def _record(buf, device, sample) -> None:
+        """Every sample a device input delivered since the last tick (``pending``), else the latest."""
+        if hasattr(device, "pending"):
+            t, x = device.pending()
+            for i in range(len(t)):
+                put_sample(buf.next_row(), t[i], x[i])
+        else:
+            put_sample(buf.next_row(), sample.t_s, sample.x)
 
     def _pause_check(self, t: float, q: np.ndarray) -> None:
         if self.snapshot is None:
@@ -498,7 +511,9 @@ class Session:
                                          if math.isfinite(self.reps.q_min) else None),
                    "lead_time_s": None, "lambda": None, "time_to_safe_stop_ms": stop_ms,
                    "warnings": describe(sup.warnings_seen, WARNINGS), "force_only": bool(self.loop.force_only),
-                   "force_models": {k: {"coef": m.coef_.tolist(), "r2": m.r2_} for k, m in self.force_models.items()}}
+                   "force_models": {k: {"coef": m.coef_.tolist(), "r2": m.r2_} for k, m in self.force_models.items()},
+                   "devices": {k: d.stats() for k, d in zip(("emg", "force", "drives"), self.dev.devices())
+                               if hasattr(d, "stats")}}
         state = self.sm.state
         reason = self.faults[0]["reason"] if self.faults else sup.trip_reason
         result = SessionResult(state, EXIT_FAULT if state is State.FAULT else EXIT_OK, reason, self.faults, timing,

@@ -44,12 +44,12 @@ class SimDrive:
     def __init__(self, network: canopen.Network, node_id: int, *, quirky: bool = False, gear_ratio: float = 50.0,
                  inertia_kgm2: float = 0.02, damping_nms: float = 0.05, friction_nm: float = 0.05,
                  bandwidth_hz: float = 15.0, fault_at_s: float | None = None, silent_at_s: float | None = None,
-                 boots: bool = True, boot_delay_s: float = 0.002) -> None:
+                 boots: bool = True, boot_delay_s: float = 0.002, position_rad: float = 0.0) -> None:
         self.network, self.id, self.quirky = network, node_id, quirky
         self.gear, self.J, self.b, self.fc = gear_ratio, inertia_kgm2, damping_nms, friction_nm
         self.wn = 2 * math.pi * bandwidth_hz
         self.fault_at_s, self.silent_at_s, self.boot_delay_s = fault_at_s, silent_at_s, boot_delay_s
-        self.q = self.qd = self.tau = 0.0  # joint side: rad, rad/s, N*m
+        self.q, self.qd, self.tau = position_rad, 0.0, 0.0  # joint side: rad, rad/s, N*m (absolute encoder)
         self.state = C.SWITCH_ON_DISABLED
         self.cw = 0
         self.rx: dict[int, int] = {}  # latest RPDO values by object index, applied at SYNC
@@ -335,11 +335,13 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--fault", action="append", default=[], metavar="NODE:S",
                     help="node NODE faults (EMCY 0x2310) S seconds after operation enabled")
     ap.add_argument("--silent", action="append", default=[], metavar="NODE:S", help="node NODE falls silent after S s")
+    ap.add_argument("--position-deg", action="append", default=[], metavar="NODE:DEG", help="joint position at power-on")
     a = ap.parse_args(argv)
     per_node: dict[int, dict] = {}
-    for spec, key in [(s, "fault_at_s") for s in a.fault] + [(s, "silent_at_s") for s in a.silent]:
-        nid, _, t = spec.partition(":")
-        per_node.setdefault(int(nid), {})[key] = float(t)
+    for spec, key, scale in ([(s, "fault_at_s", 1.0) for s in a.fault] + [(s, "silent_at_s", 1.0) for s in a.silent]
+                             + [(s, "position_rad", math.pi / 180) for s in a.position_deg]):
+        nid, _, v = spec.partition(":")
+        per_node.setdefault(int(nid), {})[key] = float(v) * scale
     net = canopen.Network()
     net.connect(interface=a.interface, channel=a.channel, bitrate=a.bitrate)
     drives = run_drives(net, [int(n) for n in a.node_ids.split(",")], quirky=a.quirky, per_node=per_node)

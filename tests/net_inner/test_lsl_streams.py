@@ -74,7 +74,7 @@ def test_every_sample_arrives_once_in_order_mapped_by_label_and_unit():
     assert np.all(np.diff(t_stream) > 0) and src.reordered == 0 and src.gaps == []
     np.testing.assert_allclose(t_loop - t_stream, src.time_correction_s)
     st = src.delay_stats()
-    assert st["n"] == n and 0 < st["median_ms"] <= st["p99_ms"] <= st["max_ms"]
+    assert st["n"] == n - src.backlog["n"] and 0 < st["median_ms"] <= st["p99_ms"] <= st["max_ms"]
 
 
 def test_order_mapping_unit_rules_and_rate():

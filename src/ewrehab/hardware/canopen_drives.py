@@ -310,6 +310,7 @@ class CanopenDrives(Drives):
             s = C.state_of(sw)
             if s == C.ENABLED:
                 n.statusword = sw
+                n.pos, n.vel = sdo[C.POSITION_ACTUAL].raw, sdo[C.VELOCITY_ACTUAL].raw
                 return
             if s in (C.FAULT, C.FAULT_REACTION):
                 code = sdo[C.ERROR_CODE].raw if C.ERROR_CODE in n.remote.object_dictionary else 0
@@ -358,8 +359,20 @@ class CanopenDrives(Drives):
             n.tpdo_t, n.tpdo_sync = time.monotonic(), self.syncs
 
     # --- cycle ---------------------------------------------------------------------------------
+    def _prime(self) -> None:
+        """Before the first tick's state: one SYNC, and wait (up to 50 ms) for every drive's TPDOs,
+        so the first reading is of now, not of the bring-up."""
+        self.network.send_message(0x80, b"")
+        self._sync_log[0] = time.monotonic()
+        self.syncs = 1
+        t_end = time.monotonic() + 0.05
+        while any(n.tpdo_sync < 1 for n in self.nodes) and time.monotonic() < t_end:
+            time.sleep(0.0002)
+
     def read(self) -> DriveReading:
         r = self.reading
+        if self.syncs == 0 and self.network is not None:
+            self._prime()
         t_oldest = float("inf")
         for n in self.nodes:
             j = n.joint
@@ -444,6 +457,7 @@ class CanopenDrives(Drives):
         """SYNC period statistics, the largest TPDO lag, identities, the stop states and the
         fault reason, for the session record."""
         return {"sync_period": self.sync_period_stats(), "reason": self.reading.fault,
+                "fault_detected_monotonic_s": self.fault_time,
                 "nodes": {n.id: {"joint": JOINTS[n.joint], "identity": n.identity, "max_tpdo_lag_syncs": n.max_lag}
                           for n in self.nodes} or self._node_info,
                 "stop_states": getattr(self, "stop_states", {})}
@@ -487,3 +501,48 @@ class CanopenDrives(Drives):
             self.network.disconnect()
             self.network = None
             self.nodes = []
+
+
+def survey(cfg: CanopenConfig, node_ids: list[int], listen_s: float = 1.0) -> list[dict]:
+    """What the bus shows, changing nothing: the nodes heard (heartbeat, boot-up, EMCY, PDO or SDO
+    traffic) within ``listen_s`` plus ``node_ids``, each with its NMT state (from its heartbeat),
+    identity (0x1018), CiA 402 state (0x6041) and mode (0x6061) read by SDO where it answers."""
+    canopen = _canopen()
+    logging.getLogger("canopen").setLevel(logging.ERROR)  # a node that does not answer is a row, not a log line
+    net = open_network(cfg)
+    try:
+        heard: dict[int, int | None] = {}
+
+        def on_message(msg) -> None:
+            nid, service = msg.arbitration_id & 0x7F, msg.arbitration_id & 0x780
+            if nid and service in (0x700, 0x580, 0x180, 0x280, 0x380, 0x480, 0x80):
+                heard.setdefault(nid, None)
+                if service == 0x700 and msg.data:
+                    heard[nid] = msg.data[0] & 0x7F
+
+        net.notifier.add_listener(on_message)
+        time.sleep(listen_s)
+        rows = []
+        for nid in sorted(set(heard) | set(node_ids)):
+            remote = canopen.RemoteNode(nid, canopen.import_od(cfg.eds or str(C.EDS), nid))
+            remote.sdo.RESPONSE_TIMEOUT = cfg.step_timeout_s
+            net.add_node(remote)
+            row = {"node": nid, "nmt": _NMT.get(heard.get(nid), "no heartbeat" if nid not in heard or heard[nid] is None
+                                              else f"state {heard[nid]}")}
+            try:
+                row["vendor_id"], row["product_code"], row["revision"], row["serial"] = (
+                    remote.sdo[C.IDENTITY][s].raw for s in (1, 2, 3, 4))
+                sw = remote.sdo[C.STATUSWORD].raw
+                row["statusword"] = sw
+                row["cia402"] = C.STATE_NAMES[C.state_of(sw)]
+                row["mode"] = remote.sdo[C.MODE_DISPLAY].raw
+            except Exception as e:  # a node that does not answer SDO, or is no CiA 402 drive
+                row["error"] = " ".join(str(e).split()) or type(e).__name__
+            rows.append(row)
+        return rows
+    finally:
+        net.disconnect()
+
+
+_NMT = {0: "boot-up", 4: "stopped", 5: "operational", 127: "pre-operational"}
+

@@ -7,7 +7,8 @@ maps each sample's stream timestamp to the loop clock, and both are kept. On Lin
 ``local_clock`` is ``CLOCK_MONOTONIC``, the loop's ``time.monotonic``. A gap (consecutive
 timestamps further apart than ``gap_factor`` sample periods) is recorded; the stream carries on
 when samples return. The delay from a sample's timestamp (on the loop clock) to the read that
-hands it to the loop is kept for every sample (``delay_stats``).
+hands it to the loop is kept for every sample after the first read (``delay_stats``; the first
+read finds what arrived since ``start``, reported as ``backlog``).
 
 sEMG: any nominal rate >= 500 Hz, any channel count >= 1; channels map in order to biceps,
 pronator, supinator, or by their ``label`` in the stream description (``biceps``, ``pronator``,
@@ -110,6 +111,8 @@ class LSLInput:
         self.time_correction_s = 0.0
         self._last_t = None
         self._delays: list[np.ndarray] = []
+        self.reads = 0  # reads that delivered samples
+        self.backlog = {"n": 0, "oldest_ms": 0.0}  # what the first of them found waiting
         self._next_correction = 0.0
 
     def start(self) -> None:
@@ -175,7 +178,11 @@ class LSLInput:
                 out[:, j] = raw[:, col] * self.scale[j]
         self._check_timing(t_stream)
         t_loop = t_stream + self.time_correction_s
-        self._delays.append(now - t_loop)
+        if self.reads:
+            self._delays.append(now - t_loop)
+        else:
+            self.backlog = {"n": len(t_stream), "oldest_ms": float((now - t_loop[0]) * 1e3)}
+        self.reads += 1
         self.received += len(t_stream)
         return out, t_stream, t_loop
 
@@ -190,7 +197,8 @@ class LSLInput:
         self._last_t = float(t[-1])
 
     def delay_stats(self) -> dict[str, float]:
-        """Sample-to-use delay on the loop clock: count, median, p99 and max (ms)."""
+        """Sample-to-use delay on the loop clock: count, median, p99 and max (ms), from the second
+        read that delivered samples on (the first finds what waited since ``start``: ``backlog``)."""
         d = np.concatenate(self._delays) if self._delays else np.zeros(0)
         if d.size == 0:
             return {"n": 0, "median_ms": float("nan"), "p99_ms": float("nan"), "max_ms": float("nan")}

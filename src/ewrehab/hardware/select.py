@@ -106,9 +106,13 @@ class _Streamed:
         self.sample = Sample(np.zeros(3))
         self._t = np.zeros(0)
         self._x = np.zeros((0, 3))
+        self.corrections: list[tuple[float, float]] = []  # (runtime clock s, LSL clock offset s) at each change
 
     def read(self) -> Sample:
         x, t_loop = self._pull()
+        tc = getattr(self.src, "time_correction_s", None)
+        if tc is not None and (not self.corrections or self.corrections[-1][1] != tc):
+            self.corrections.append((self.now(), tc))
         if len(t_loop):
             offset = self.now() - time.monotonic()
             self._t, self._x = t_loop + offset, x
@@ -134,7 +138,11 @@ class _Streamed:
         out = {k: getattr(src, k) for k in keys if hasattr(src, k)}
         if hasattr(src, "gaps"):
             out["gaps"] = [{"t0_s": a, "t1_s": b, "missing": n} for a, b, n in src.gaps]
+            # the recorded sample times are stream time + this offset + (runtime - monotonic clock):
+            # with these, each sample's LSL timestamp is recovered exactly
+            out["time_corrections"] = [{"t_s": t, "offset_s": c} for t, c in self.corrections]
             out["delay_to_tick"] = src.delay_stats()
+            out["backlog_at_first_tick"] = src.backlog
             out["stream"] = src.info
         return out
 

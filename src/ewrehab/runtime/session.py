@@ -260,7 +260,8 @@ class Session:
             self._cal_emg[i], self._cal_f[i], self._cal_q[i] = emg, f, q
         elif i == rest_n:
             self.writer.event(t, "calibration", f"tare and sEMG rest baseline from {rest_n} samples")
-            rest = (self._cal_emg[:rest_n].copy(), self._cal_f[:rest_n].copy(), self._cal_q.copy())
+            rest = (None if self.cfg.backend.source("emg") == "none" else self._cal_emg[:rest_n].copy(),
+                    self._cal_f[:rest_n].copy(), self._cal_q.copy())  # no sEMG (passive only): no baseline
             self._rest = rest
             self._cal_chain = robot_chain(self.chain_config, self.geometry).fit_rest(*rest)
             bias = ForceTorqueConverter(self.geometry).tare(rest[1], rest[2]).bias_

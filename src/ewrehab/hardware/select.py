@@ -21,10 +21,9 @@ from collections.abc import Callable
 from typing import Literal
 
 import numpy as np
-from pydantic import Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from ..errors import UserInputError
-from ..validated import ValidatedModel
 from .base import Backend, EMGSource, ForceSensor, Sample
 
 EMG_SPEC = r"^(auto|sim|none|lsl:.+)$"
@@ -33,8 +32,11 @@ Vec3 = tuple[float, float, float]
 Ids = tuple[int, int, int]
 
 
-class BackendSection(ValidatedModel):
-    """The ``[backend]`` section of the run configuration (node id 0: no drive on that joint)."""
+class BackendSection(BaseModel):
+    """The ``[backend]`` section of the run configuration (node id 0: no drive on that joint);
+    validated as part of the run configuration, so errors name ``backend.field``."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
     robot: Literal["sim", "canopen"] = "sim"  # the drives (--drives)
     emg: str = Field("auto", pattern=EMG_SPEC)  # auto: sim on the simulated robot, none on drives

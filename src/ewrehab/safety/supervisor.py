@@ -11,7 +11,7 @@ runtime calls :meth:`Supervisor.check_inputs` before the control loop and
 
 Reactions:
 
-- faults (``F_*`` bits): e-stop, drive fault, a stale input (watchdog), NaN/inf or out-of-range
+- faults (``F_*`` bits of :mod:`.codes`): e-stop, drive fault, a stale input (watchdog), NaN/inf or out-of-range
   force or joint state, soft position limit, velocity, acceleration, interaction force, a
   non-finite command, a loop overrun, a recording overflow. Any fault starts the safe stop.
 - warnings (``W_*`` bits): sEMG flat line (electrode off), saturation, pop (far beyond the
@@ -31,24 +31,8 @@ import numpy as np
 from numba import njit
 
 from ..sensing.force_torque import force_torque_tick
+from .codes import F_CMD, FAULTS, W_CLIP, W_EMG_BAD, describe
 from .limits import SafetyLimits
-
-FAULTS = ("e-stop", "drive fault", "stale force", "stale sEMG", "stale joint state", "force not finite",
-          "joint state not finite", "force out of sensor range", "interaction torque limit", "soft position limit",
-          "velocity limit", "acceleration limit", "command not finite", "loop overrun", "recording overflow",
-          "external e-stop")
-WARNINGS = ("sEMG flat line (electrode off)", "sEMG saturated", "sEMG pop", "sEMG not finite", "sEMG sample dropped",
-            "force sample dropped", "torque command clipped")
-(F_ESTOP, F_DRIVE, F_STALE_FORCE, F_STALE_EMG, F_STALE_Q, F_NAN_FORCE, F_NAN_Q, F_FORCE_RANGE, F_INTERACTION,
- F_POS, F_VEL, F_ACC, F_CMD, F_OVERRUN, F_WRITER, F_EXTERNAL) = (1 << i for i in range(len(FAULTS)))
-W_EMG_FLAT, W_EMG_SAT, W_EMG_POP, W_EMG_NAN, W_EMG_DROP, W_FORCE_DROP, W_CLIP = (1 << i for i in range(len(WARNINGS)))
-W_EMG_BAD = W_EMG_FLAT | W_EMG_SAT | W_EMG_POP | W_EMG_NAN
-
-
-def describe(bits: int, names: tuple[str, ...]) -> str:
-    """The names of the set bits, comma-separated."""
-    return ", ".join(n for i, n in enumerate(names) if bits >> i & 1)
-
 
 # parameter vector layout (per-joint blocks of 3, then scalars)
 P_QLO, P_QHI, P_QD, P_QDD, P_TAU, P_F = 0, 3, 6, 9, 12, 15
@@ -131,6 +115,24 @@ def input_check_tick(par, ft_par, tau_int, st, emg_prev, emg_flat, now, emg, emg
     return fault, warn
 
 
+@njit(cache=True, nogil=True)
+def command_check_tick(tau, tau_max, out):
+    """``out`` = ``tau`` clipped to +-``tau_max``; returns 0 (as given), 1 (clipped) or 2 (not finite)."""
+    code = 0
+    for j in range(3):
+        x = tau[j]
+        if not math.isfinite(x):
+            return 2
+        if x > tau_max[j]:
+            x = tau_max[j]
+            code = 1
+        elif x < -tau_max[j]:
+            x = -tau_max[j]
+            code = 1
+        out[j] = x
+    return code
+
+
 class Supervisor:
     """The safety supervisor for one session at control period ``dt_s`` with ``n_emg`` sEMG
     channels; ``ft_params`` the handle's packed force-torque parameters (geometry, tare bias).
@@ -158,7 +160,6 @@ class Supervisor:
         self._ft = np.array(ft_params, dtype=np.float64)
         self.tau_interaction = np.zeros(3)
         self._tau_max = np.asarray(limits.tau_max_nm, dtype=np.float64)
-        self._neg_tau_max = -self._tau_max
         self.n_emg = n_emg
         self._st = np.zeros(N_ST0)
         self._emg_prev = np.full(n_emg, np.nan)
@@ -228,14 +229,13 @@ class Supervisor:
         ramp once tripped (``tau`` may then be None). A non-finite command trips the stop."""
         out = self._out
         if not self.tripped:
-            if not (math.isfinite(tau[0]) and math.isfinite(tau[1]) and math.isfinite(tau[2])):
+            code = command_check_tick(tau, self._tau_max, out)
+            if code == 2:
                 self.faults |= F_CMD
                 self._trip(now, F_CMD, describe(F_CMD, FAULTS))
-            else:
-                np.clip(tau, self._neg_tau_max, self._tau_max, out=out)
-                if out[0] != tau[0] or out[1] != tau[1] or out[2] != tau[2]:
-                    self.warnings |= W_CLIP
-                    self.warnings_seen |= W_CLIP
+            elif code == 1:
+                self.warnings |= W_CLIP
+                self.warnings_seen |= W_CLIP
         if self.tripped:
             k = 1.0 - (now - self.t_trip_s) / (self.limits.stop_ms * 1e-3)
             if k <= 0.0:

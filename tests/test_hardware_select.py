@@ -33,7 +33,7 @@ def test_auto_is_sim_on_the_simulated_robot_and_none_on_drives():
 
 @pytest.mark.parametrize("args, msg", [
     (["--emg", "sim", "--drives", "canopen"], "emg = sim needs the simulated robot"),
-    (["--force", "usb:1"], "force: String should match pattern"),
+    (["--force", "usb:1"], "backend.force"),
     (["--emg", "none", "--mode", "active"], "--emg none: active mode needs sEMG"),
     (["--drives", "canopen", "--node-ids", "1,2,3,4"], "--node-ids takes up to 3"),
     (["--drives", "canopen", "--node-ids", "0"], "at least one joint needs a drive"),
@@ -47,3 +47,30 @@ def test_run_device_errors_are_one_line_exit_2(tmp_path, args, msg):
     r = _run("--data-dir", str(tmp_path), "--duration", "1", *args)
     assert r.exit_code == 2, r.output
     assert msg in r.output and "Traceback" not in r.output
+
+
+def test_session_with_a_netft_sensor_records_every_record(tmp_path):
+    """A real-time passive session on the simulated robot with the handle force from an RDT
+    emulator on 127.0.0.1: every record the sensor sent is in the recording, in SI units."""
+    import numpy as np
+
+    from ewrehab.hardware.peers.netft_emulator import NetFTEmulator
+    from runtime_helpers import run_short
+
+    wrench = np.array([1.5, -0.5, 2.0, 0.0, 0.0, 0.0])
+    emu = NetFTEmulator(counts_per_force=1000.0, wrench=lambda t: wrench).start()
+    try:
+        r, data, s = run_short(tmp_path, **{"session.realtime": True, "session.sched_fifo": False,
+                                            "session.mode": "passive", "session.duration_s": 1.0,
+                                            "limits.overrun_fault_ms": 250.0, "limits.input_max_age_ms": 250.0,
+                                            "backend.force": f"netft:127.0.0.1:{emu.port}",
+                                            "backend.netft_counts_per_force": 1000.0})
+    finally:
+        emu.stop()
+    assert r.exit_code == 0, r.reason
+    dev = r.metrics["devices"]["force"]
+    f = data.streams["force"]
+    assert len(f["t_s"]) == dev["delivered"] > 1000 and dev["lost"] == dev["out_of_order"] == 0
+    assert dev["received"] - dev["delivered"] < 50  # what arrived after the last tick
+    np.testing.assert_allclose(np.column_stack([f["f_x_n"], f["f_y_n"], f["f_z_n"]]), np.tile(wrench[:3], (len(f["t_s"]), 1)))
+    assert np.all(np.diff(f["t_s"]) >= 0)

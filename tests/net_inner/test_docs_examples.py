@@ -84,7 +84,7 @@ def test_real_emg_stream_with_the_simulated_robot(tmp_path):
     dev = end["metrics"]["devices"]["emg"]
     t = emg["t_s"]
     assert end["end_state"] == "stopped" and data.complete
-    assert len(t) == dev["received"] > 3000  # every sample the stream delivered is in the recording
+    assert len(t) == dev["delivered"] == dev["received"] > 3000  # every sample the stream delivered is recorded
     # 1 kHz: none dropped, duplicated or reordered (LSL's clock offset, refreshed each second, moves by µs)
     assert np.all(np.abs(np.diff(t) - 1e-3) < 1e-4)
     assert len(dev["time_corrections"]) >= 1

@@ -109,6 +109,7 @@ class _Streamed:
         self._t = np.zeros(0)
         self._x = np.zeros((0, 3))
         self.corrections: list[tuple[float, float]] = []  # (runtime clock s, LSL clock offset s) at each change
+        self.delivered = 0  # samples handed to the session (received - delivered: arrived after the last tick)
 
     def read(self) -> Sample:
         x, t_loop = self._pull()
@@ -122,6 +123,7 @@ class _Streamed:
             s.x[:] = x[-1]
             s.t_s = float(self._t[-1])
             s.seq += len(t_loop)
+            self.delivered += len(t_loop)
         else:
             self._t, self._x = self._t[:0], self._x[:0]
         return self.sample
@@ -137,7 +139,7 @@ class _Streamed:
         """What the source counted (samples, gaps, losses) and, for LSL, the sample-to-use delay."""
         src = self.src
         keys = ("received", "reordered", "lost", "out_of_order", "status_errors", "overflowed", "time_correction_s")
-        out = {k: getattr(src, k) for k in keys if hasattr(src, k)}
+        out = {"delivered": self.delivered, **{k: getattr(src, k) for k in keys if hasattr(src, k)}}
         if hasattr(src, "gaps"):
             out["gaps"] = [{"t0_s": a, "t1_s": b, "missing": n} for a, b, n in src.gaps]
             # the recorded sample times are stream time + this offset + (runtime - monotonic clock):

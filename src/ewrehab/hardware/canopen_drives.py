@@ -172,8 +172,8 @@ class CanopenDrives(Drives):
             n = _Node(j, nid, remote)
             remote.nmt.add_heartbeat_callback(self._on_heartbeat(n))
             remote.emcy.add_callback(self._on_emcy(n))
-            self.network.subscribe(0x180 + nid, self._on_tpdo1(n))
-            self.network.subscribe(0x280 + nid, self._on_tpdo2(n))
+            self.network.subscribe(0x180 + nid, self._on_tpdo(n, 1))
+            self.network.subscribe(0x280 + nid, self._on_tpdo(n, 2))
             self.nodes.append(n)
 
     def start(self) -> None:
@@ -338,18 +338,17 @@ class CanopenDrives(Drives):
                 n.emcy.append((time.monotonic(), err.code, err.register))
         return cb
 
-    def _on_tpdo1(self, n: _Node):
-        def cb(can_id, data, timestamp) -> None:
-            if len(data) >= 6:
-                n.statusword, n.pos = struct.unpack_from("<Hi", data)
-                self._tpdo_arrived(n, 1)
-        return cb
+    def _on_tpdo(self, n: _Node, which: int):
+        """TPDO1 (statusword, position actual) or TPDO2 (velocity actual, torque actual) of ``n``."""
+        layout = struct.Struct("<Hi" if which == 1 else "<ih")
 
-    def _on_tpdo2(self, n: _Node):
         def cb(can_id, data, timestamp) -> None:
-            if len(data) >= 6:
-                n.vel, n.torque = struct.unpack_from("<ih", data)
-                self._tpdo_arrived(n, 2)
+            if len(data) >= layout.size:
+                if which == 1:
+                    n.statusword, n.pos = layout.unpack_from(data)
+                else:
+                    n.vel, n.torque = layout.unpack_from(data)
+                self._tpdo_arrived(n, which)
         return cb
 
     def _tpdo_arrived(self, n: _Node, which: int) -> None:

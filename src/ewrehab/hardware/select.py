@@ -151,7 +151,20 @@ class _Streamed:
         return out
 
 
-class LSLEMG(_Streamed, EMGSource):
+class _LSL(_Streamed):
+    """An LSL inlet, resolved and opened at construction (its rate is then known)."""
+
+    def __init__(self, src, now) -> None:
+        super().__init__(src, now)
+        self.src.start()
+        self.rate_hz = self.src.rate_hz
+
+    def _pull(self):
+        x, _, t_loop = self.src.read()
+        return x, t_loop
+
+
+class LSLEMG(_LSL, EMGSource):
     """sEMG from an LSL stream (:class:`.lsl.LSLEMGSource`), V, biceps/pronator/supinator."""
 
     n_channels = 3
@@ -160,27 +173,15 @@ class LSLEMG(_Streamed, EMGSource):
         from .lsl import LSLEMGSource  # noqa: PLC0415
 
         super().__init__(LSLEMGSource(cfg), now)
-        self.src.start()
-        self.rate_hz = self.src.rate_hz
-
-    def _pull(self):
-        x, _, t_loop = self.src.read()
-        return x, t_loop
 
 
-class LSLForce(_Streamed, ForceSensor):
+class LSLForce(_LSL, ForceSensor):
     """Handle force from an LSL stream (:class:`.lsl.LSLForceSensor`), N, sensor frame."""
 
     def __init__(self, cfg, now) -> None:
         from .lsl import LSLForceSensor  # noqa: PLC0415
 
         super().__init__(LSLForceSensor(cfg), now)
-        self.src.start()
-        self.rate_hz = self.src.rate_hz
-
-    def _pull(self):
-        x, _, t_loop = self.src.read()
-        return x, t_loop
 
 
 class NetFTForce(_Streamed, ForceSensor):
@@ -217,9 +218,9 @@ def build_backend(b: BackendSection, sim: Backend, rate_hz: float, now: Callable
     names in its place. Opens the device inputs (DeviceError naming what failed)."""
     opened = []
     try:
-        emg = _emg(b, sim, rate_hz, now)
+        emg = _input(b, "emg", sim, rate_hz, now)
         opened.append(emg)
-        force = _force(b, sim, rate_hz, now)
+        force = _input(b, "force", sim, rate_hz, now)
         opened.append(force)
         if b.robot == "canopen":
             from .canopen_drives import CanopenDrives  # noqa: PLC0415
@@ -235,30 +236,21 @@ def build_backend(b: BackendSection, sim: Backend, rate_hz: float, now: Callable
     return Backend(emg, force, drives, sim.estop)
 
 
-def _emg(b: BackendSection, sim: Backend, rate_hz: float, now) -> EMGSource:
-    spec = b.source("emg")
+def _input(b: BackendSection, name: str, sim: Backend, rate_hz: float, now):
+    """The ``emg`` or ``force`` input the configuration names."""
+    spec = b.source(name)
     if spec == "sim":
-        return sim.emg
-    if spec == "none":
-        return NoInput(now, rate_hz)
-    from .lsl import parse_lsl  # noqa: PLC0415
-
-    return LSLEMG(parse_lsl(spec[4:], type=None, unit=b.emg_unit or None, resolve_timeout_s=b.lsl_timeout_s), now)
-
-
-def _force(b: BackendSection, sim: Backend, rate_hz: float, now) -> ForceSensor:
-    spec = b.source("force")
-    if spec == "sim":
-        return sim.force
+        return getattr(sim, name)
     if spec == "none":
         return NoInput(now, rate_hz)
     kind, _, rest = spec.partition(":")
     if kind == "lsl":
         from .lsl import parse_lsl  # noqa: PLC0415
 
+        if name == "emg":
+            return LSLEMG(parse_lsl(rest, unit=b.emg_unit or None, resolve_timeout_s=b.lsl_timeout_s), now)
         return LSLForce(parse_lsl(rest, resolve_timeout_s=b.lsl_timeout_s), now)
     from .netft import parse_netft  # noqa: PLC0415
 
     return NetFTForce(parse_netft(rest, counts_per_force=b.netft_counts_per_force,
                                   counts_per_torque=b.netft_counts_per_torque), b.netft_rate_hz, now)
-

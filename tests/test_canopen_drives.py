@@ -153,5 +153,7 @@ def test_config_errors_are_one_line():
         CanopenConfig(node_ids=(None, None, None))
     with pytest.raises(UserInputError, match="interface"):
         CanopenConfig(interface="carrier-pigeon")
+    with pytest.raises(DeviceError, match="CAN interface 'pigeon' is not a python-can interface .*socketcan"):
+        CanopenDrives(CanopenConfig(interface="pigeon")).start()
     with pytest.raises(DeviceError, match="CAN bus socketcan:vcan9: cannot open"):
         CanopenDrives(CanopenConfig(interface="socketcan", channel="vcan9")).start()

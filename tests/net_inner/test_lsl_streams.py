@@ -147,3 +147,19 @@ def test_stream_sim_publishes_the_virtual_subject():
     assert len(t) >= 500 and np.all(np.diff(t) > 0) and emg.reordered == 0
     assert 1e-7 < np.std(x[:, 0]) < 1e-2  # a few µV to mV of sEMG, in volts
     assert np.all(np.isfinite(f)) and np.abs(f).max() < 200
+
+
+def test_devices_lists_the_streams():
+    import json
+
+    from typer.testing import CliRunner
+
+    from ewrehab.cli import app
+
+    o = _outlet("amp-listed", 8, 2048, units=["uV"] * 8)  # noqa: F841
+    seen = set()
+    for _ in range(3):  # one resolve round may miss a stream
+        r = CliRunner().invoke(app, ["devices", "--json", "--wait", "1"])
+        assert r.exit_code == 0, r.output
+        seen |= {(s["name"], s["type"], s["channels"], s["rate_hz"]) for s in json.loads(r.output)["lsl"]}
+    assert ("amp-listed", "EMG", 8, 2048.0) in seen

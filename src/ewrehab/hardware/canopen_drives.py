@@ -43,7 +43,6 @@ from . import cia402 as C
 from .base import DRIVE_FAULT, DRIVE_OK, DriveReading, Drives
 
 log = logging.getLogger(__name__)
-Interface = Literal["socketcan", "pcan", "kvaser", "udp_multicast", "virtual", "ixxat", "vector", "slcan", "neovi"]
 DEFAULT_CHANNEL = {"socketcan": "can0", "pcan": "PCAN_USBBUS1", "kvaser": "0", "udp_multicast": "239.74.163.2",
                    "virtual": "ewrehab", "ixxat": "0", "vector": "0", "slcan": "/dev/ttyACM0", "neovi": "1"}
 TWO_PI = 2.0 * np.pi
@@ -53,7 +52,7 @@ class CanopenConfig(ValidatedModel):
     """The CAN bus, the node of each joint (elbow, wrist, radioulnar; None: no drive) and the
     drives' settings. Units of the overrides: encoder increments per motor revolution, N*m."""
 
-    interface: Interface = "socketcan"
+    interface: str = Field(default="socketcan", pattern=r"^[a-z][a-z0-9_]*$")  # any python-can interface
     channel: str | None = None  # None: the interface's usual first channel
     bitrate: int = Field(default=1_000_000, ge=10_000, le=1_000_000)
     node_ids: tuple[int | None, int | None, int | None] = (1, None, None)
@@ -83,7 +82,7 @@ class CanopenConfig(ValidatedModel):
 
     @property
     def bus_channel(self) -> str:
-        return self.channel or DEFAULT_CHANNEL[self.interface]
+        return self.channel or DEFAULT_CHANNEL.get(self.interface, "0")
 
 
 def parse_node_ids(spec: str) -> tuple[int | None, int | None, int | None]:
@@ -109,6 +108,11 @@ def open_network(cfg: CanopenConfig):
     kw = {"interface": cfg.interface, "channel": cfg.bus_channel}
     if cfg.interface not in ("virtual", "udp_multicast"):
         kw["bitrate"] = cfg.bitrate
+    import can  # noqa: PLC0415
+
+    if cfg.interface not in can.VALID_INTERFACES:
+        raise DeviceError(f"CAN interface {cfg.interface!r} is not a python-can interface "
+                          f"({', '.join(sorted(can.VALID_INTERFACES))})")
     try:
         net.connect(**kw)
     except Exception as e:  # python-can raises interface-specific errors

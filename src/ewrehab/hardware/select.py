@@ -47,8 +47,7 @@ class BackendSection(BaseModel):
     netft_counts_per_force: float = Field(1_000_000.0, gt=0)
     netft_counts_per_torque: float = Field(1_000_000.0, gt=0)
     netft_rate_hz: float = Field(1000.0, gt=0, le=10_000)
-    can_interface: Literal["socketcan", "pcan", "kvaser", "udp_multicast", "virtual", "ixxat", "vector", "slcan",
-                           "neovi"] = "socketcan"
+    can_interface: str = Field("socketcan", pattern=r"^[a-z][a-z0-9_]*$")  # any python-can interface
     can_channel: str = ""  # empty: the interface's usual first channel
     can_bitrate: int = Field(1_000_000, ge=10_000, le=1_000_000)
     node_ids: Ids = (1, 2, 3)  # elbow, wrist, radioulnar

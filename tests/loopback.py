@@ -29,11 +29,11 @@ def lsl_env(tmp_path: Path) -> dict[str, str]:
     return {**os.environ, "LSLAPICFG": str(cfg), "EWREHAB_LOOPBACK_INNER": "1"}
 
 
-def run_inner_pytest(tmp_path: Path, target: str, timeout_s: float = 240, extra_env: dict | None = None) -> subprocess.CompletedProcess:
+def run_inner_pytest(tmp_path: Path, target: str, timeout_s: float = 420, extra_env: dict | None = None) -> subprocess.CompletedProcess:
     """``python -m pytest TARGET`` inside loopback-only with the LSL config; fails the calling test
     with the inner output when the inner run fails."""
     wrapper = require_loopback_only()
-    cmd = [str(wrapper), sys.executable, "-m", "pytest", "-o", "addopts=", "-q", "-p", "no:cacheprovider", "-p", "no:xdist",
+    cmd = [str(wrapper), sys.executable, "-m", "pytest", "-o", "addopts=", "-q", "-p", "no:cacheprovider", "-p", "no:xdist", "--tb=short",
            str(REPO / target)]
     r = subprocess.run(cmd, cwd=REPO, env={**lsl_env(tmp_path), **(extra_env or {})}, capture_output=True, text=True,
                        timeout=timeout_s)

@@ -26,7 +26,7 @@ def _drive_process(*args):
 
 
 def test_csp_at_1khz_then_a_drive_fault_ends_in_a_defined_stop():
-    p = _drive_process("--node-ids", "1,2", "--fault", "2:1.5")
+    p = _drive_process("--node-ids", "1,2", "--fault", "2:1.2")
     # Generous TPDO and heartbeat limits: the Python drives and this master share 2 busy cores, and
     # a drive process descheduled for 100 ms must not read as a fault here.
     d = CanopenDrives(CanopenConfig(interface="udp_multicast", node_ids=(1, 2, None), mode="csp",
@@ -34,7 +34,7 @@ def test_csp_at_1khz_then_a_drive_fault_ends_in_a_defined_stop():
     try:
         d.start()
         target = lambda t: np.array([0.4 * math.sin(2 * math.pi * 0.5 * t), -0.2 * math.sin(2 * math.pi * t), 0.0])  # noqa: E731
-        t, q, qd, tau = cycle(d, 4.0, q_target=target, period_s=0.001)
+        t, q, qd, tau = cycle(d, 3.0, q_target=target, period_s=0.001)
         r = d.read()
         assert r.status == DRIVE_FAULT and r.fault.startswith("node 2 (wrist): EMCY 0x2310"), r.fault
         t_detect = d.fault_time
@@ -51,7 +51,7 @@ def test_csp_at_1khz_then_a_drive_fault_ends_in_a_defined_stop():
         out = p.communicate(timeout=10)[0]
     t_fault = float(re.search(r"node 2 fault at ([\d.]+)", out).group(1))  # CLOCK_MONOTONIC, shared by both processes
     assert d.stop_states == {1: "quick stop active", 2: "fault"}
-    ok = (t > 0.5) & (t < 1.4)
+    ok = (t > 0.4) & (t < 1.15)
     want = np.array([target(x)[:2] for x in t[ok]])
     err = q[ok, :2] - want
     # the drives follow the target; on 2 shared cores the Python drives' answers lag by up to tens of ms

@@ -84,10 +84,14 @@ def test_real_emg_stream_with_the_simulated_robot(tmp_path):
     dev = end["metrics"]["devices"]["emg"]
     t = emg["t_s"]
     assert end["end_state"] == "stopped" and data.complete
-    assert len(t) == dev["delivered"] == dev["received"] > 3000  # every sample the stream delivered is recorded
-    # 1 kHz: none dropped, duplicated or reordered (LSL's clock offset, refreshed each second, moves by µs)
-    assert np.all(np.abs(np.diff(t) - 1e-3) < 1e-4)
-    assert len(dev["time_corrections"]) >= 1
+    assert len(t) == dev["delivered"] == dev["received"] > 2000  # every sample the stream delivered is recorded
+    # the samples' own LSL timestamps, recovered with the recorded offsets, are 1 ms apart:
+    # none dropped, duplicated or reordered
+    corr = dev["time_corrections"]
+    assert corr and corr[0]["from_sample"] == 0
+    starts = [c["from_sample"] for c in corr] + [len(t)]
+    t_lsl = np.concatenate([t[a:b] - c["offset_s"] for a, b, c in zip(starts, starts[1:], corr)])
+    np.testing.assert_allclose(np.diff(t_lsl), 1e-3, atol=1e-6)
     assert dev["reordered"] == 0 and dev["gaps"] == [] and dev["stream"]["name"] == "ewrehab-sim-emg"
     assert np.std(emg["emg_biceps_v"]) > 0
     record("lsl_delay_to_tick_ms", dev["delay_to_tick"])

@@ -195,6 +195,7 @@ class CanopenDrives(Drives):
         t = time.monotonic()
         for n in self.nodes:
             n.tpdo_t, n.tpdo_sync = t, 0
+            self._target_q[n.joint] = n.pos / n.per_rad  # CSP holds where the drive is until told otherwise
 
     def _step(self, n: _Node, step: str, fn, *args):
         try:

@@ -41,6 +41,7 @@ MIN_EMG_RATE_HZ = 500.0
 
 def _pylsl():
     import pylsl  # noqa: PLC0415  (only once an LSL stream is used: it loads liblsl)
+    import pylsl.util  # noqa: PLC0415,F401  (its TimeoutError)
 
     return pylsl
 
@@ -124,7 +125,7 @@ class LSLInput:
             full = self.inlet.info(timeout=c.resolve_timeout_s)
             self.inlet.open_stream(timeout=c.resolve_timeout_s)
             self.time_correction_s = self.inlet.time_correction(timeout=c.resolve_timeout_s)
-        except pylsl.TimeoutError:
+        except pylsl.util.TimeoutError:
             self.stop()
             raise DeviceError(f"LSL stream {c.name!r}: resolved but did not answer within {c.resolve_timeout_s:g} s") from None
         self.info = describe(full)

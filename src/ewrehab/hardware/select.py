@@ -11,7 +11,7 @@ always current and never new (so nothing is recorded for it and the watchdog sta
 Device inputs are opened when the backend is built (the session needs their rates for its
 recording); every sample they deliver is handed to the recording through ``pending``; the loop
 uses the newest at each tick. Times are mapped to the runtime clock with the offset between it
-and ``time.monotonic`` (both CLOCK_MONOTONIC on Linux).
+and ``time.monotonic`` (taken once: both are CLOCK_MONOTONIC on Linux).
 """
 
 from __future__ import annotations
@@ -107,17 +107,19 @@ class _Streamed:
         self.sample = Sample(np.zeros(3))
         self._t = np.zeros(0)
         self._x = np.zeros((0, 3))
-        self.corrections: list[tuple[float, float]] = []  # (runtime clock s, LSL clock offset s) at each change
+        self.corrections: list[tuple[int, float]] = []  # (first sample, LSL time -> session time offset s)
         self.delivered = 0  # samples handed to the session (received - delivered: arrived after the last tick)
+        self._clock_offset: float | None = None  # session clock - time.monotonic (constant: one clock)
 
     def read(self) -> Sample:
         x, t_loop = self._pull()
-        tc = getattr(self.src, "time_correction_s", None)
-        if tc is not None and (not self.corrections or self.corrections[-1][1] != tc):
-            self.corrections.append((self.now(), tc))
+        if self._clock_offset is None:
+            self._clock_offset = self.now() - time.monotonic()
         if len(t_loop):
-            offset = self.now() - time.monotonic()
-            self._t, self._x = t_loop + offset, x
+            tc = getattr(self.src, "time_correction_s", None)
+            if tc is not None and (not self.corrections or self.corrections[-1][1] != tc + self._clock_offset):
+                self.corrections.append((self.delivered, tc + self._clock_offset))
+            self._t, self._x = t_loop + self._clock_offset, x
             s = self.sample
             s.x[:] = x[-1]
             s.t_s = float(self._t[-1])
@@ -141,9 +143,8 @@ class _Streamed:
         out = {"delivered": self.delivered, **{k: getattr(src, k) for k in keys if hasattr(src, k)}}
         if hasattr(src, "gaps"):
             out["gaps"] = [{"t0_s": a, "t1_s": b, "missing": n} for a, b, n in src.gaps]
-            # the recorded sample times are stream time + this offset + (runtime - monotonic clock):
-            # with these, each sample's LSL timestamp is recovered exactly
-            out["time_corrections"] = [{"t_s": t, "offset_s": c} for t, c in self.corrections]
+            # recorded time = the sample's LSL timestamp + offset_s, from sample from_sample on
+            out["time_corrections"] = [{"from_sample": k, "offset_s": c} for k, c in self.corrections]
             out["delay_to_tick"] = src.delay_stats()
             out["backlog_at_first_tick"] = src.backlog
             out["stream"] = src.info

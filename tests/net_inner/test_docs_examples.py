@@ -93,7 +93,7 @@ def test_real_emg_stream_with_the_simulated_robot(tmp_path):
     t_lsl = np.concatenate([t[a:b] - c["offset_s"] for a, b, c in zip(starts, starts[1:], corr)])
     np.testing.assert_allclose(np.diff(t_lsl), 1e-3, atol=1e-6)
     assert dev["reordered"] == 0 and dev["gaps"] == [] and dev["stream"]["name"] == "ewrehab-sim-emg"
-    assert np.std(emg["emg_biceps_v"]) > 0
+    assert 1e-7 < np.std(emg["emg_biceps_v"]) < 1e-2  # the virtual subject's sEMG: µV to mV, in volts
     record("lsl_delay_to_tick_ms", dev["delay_to_tick"])
     record("lsl_session_timing", end["timing"])
 

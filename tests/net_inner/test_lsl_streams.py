@@ -1,17 +1,14 @@
 """LSL backends against real pylsl outlets in this process (run inside loopback-only)."""
 
-import subprocess
-import sys
 import threading
 import time
-from pathlib import Path
 
 import numpy as np
 import pylsl
 import pytest
 
 from ewrehab.errors import DeviceError
-from ewrehab.hardware.lsl import LSLEMGSource, LSLForceSensor, LSLStreamConfig, list_streams
+from ewrehab.hardware.lsl import LSLEMGSource, LSLForceSensor, LSLStreamConfig
 
 
 def _outlet(name, n_ch, rate, labels=None, units=None, type_="EMG", fmt=pylsl.cf_float32):
@@ -126,27 +123,6 @@ def test_force_stream_in_newtons_by_axis_label():
     o2 = _outlet("ft-kg", 3, 1000, units=["kg"] * 3, type_="Force")  # noqa: F841
     with pytest.raises(DeviceError, match="unit 'kg' is not a force unit"):
         LSLForceSensor(LSLStreamConfig(name="ft-kg")).start()
-
-
-def test_stream_sim_publishes_the_virtual_subject():
-    p = subprocess.Popen([str(Path(sys.executable).with_name("ewrehab")), "stream-sim", "--duration", "3", "--rate-hz", "1000",
-                          "--emg-name", "sim-emg", "--force-name", "sim-force"], stdout=subprocess.PIPE, text=True)
-    try:
-        assert p.stdout.readline().startswith("streaming sim-emg / sim-force")  # its outlets exist
-        emg = LSLEMGSource(LSLStreamConfig(name="sim-emg", type="EMG", resolve_timeout_s=10))
-        force = LSLForceSensor(LSLStreamConfig(name="sim-force", type="Force", resolve_timeout_s=10))
-        emg.start()
-        force.start()
-        names = {s["name"] for _ in range(3) for s in list_streams(1.0)}  # one resolve round may miss a stream
-        x, t, _ = _read_until(emg, 500)
-        f, _, _ = _read_until(force, 500)
-    finally:
-        p.wait(timeout=20)
-    assert {"sim-emg", "sim-force"} <= names
-    assert emg.present == ("biceps", "pronator", "supinator") and emg.rate_hz == 1000.0
-    assert len(t) >= 500 and np.all(np.diff(t) > 0) and emg.reordered == 0
-    assert 1e-7 < np.std(x[:, 0]) < 1e-2  # a few µV to mV of sEMG, in volts
-    assert np.all(np.isfinite(f)) and np.abs(f).max() < 200
 
 
 def test_devices_lists_the_streams():

@@ -363,6 +363,8 @@ from .cli_runtime import register as _register_runtime  # noqa: E402  (needs app
 
 _register_runtime(app, user_errors)
 
+from . import cli_hardware  # noqa: E402,F401  (registers stream-sim and devices)
+
 
 def main() -> None:
     """Console entry point."""

@@ -78,6 +78,9 @@ class NetFTForceSensor:
         c = self.config
         try:
             self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            # room for about a second of records (the kernel caps it at net.core.rmem_max), so a
+            # stalled receiver thread loses nothing that a larger buffer could have kept
+            self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
             self._sock.settimeout(0.05)
             self._sock.connect((c.host, c.port))
             self._sock.send(REQUEST.pack(RDT_HEADER, CMD_START_REALTIME, 0))

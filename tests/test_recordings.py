@@ -196,10 +196,10 @@ def test_small_jitter_accepted_and_replaced_by_grid(tmp_path):
 def test_short_nan_runs_interpolated_with_note(tmp_path):
     x = np.arange(1000, dtype=float)
     x[[100, 101, 102, 500]] = [np.nan, np.inf, np.nan, np.nan]
-    path = write_csv(tmp_path / "r.csv", {"time_s": np.arange(1000) / 1000.0, "b_v": x})
+    path = write_csv(tmp_path / "r.csv", {"time_s": np.arange(1000) / 1000.0, "b_mv": x})
     got = load_recording(path, ["b"])
-    np.testing.assert_allclose(got.emg[:, 0], np.arange(1000.0))
-    assert got.notes == ["b_v: 4 non-finite samples in 2 run(s) filled by linear interpolation"]
+    np.testing.assert_allclose(got.emg[:, 0], np.arange(1000.0) * 1e-3)
+    assert got.notes == ["b_mv: 4 non-finite samples in 2 run(s) filled by linear interpolation"]
 
 
 # ---------------------------------------------------------------- bad input
@@ -254,7 +254,7 @@ def test_long_nan_run_names_column_and_time(tmp_path):
     x = np.zeros(1000)
     x[250:254] = np.nan
     path = write_csv(tmp_path / "r.csv", {"time_s": np.arange(1000) / 1000.0, "b_v": x})
-    one_line_error(r"column 'b_v' has 4 non-finite samples in a row from t=0\.2500 s", path, ["b"])
+    one_line_error(r"column 'b_v' has 4 bad samples \(non-finite or beyond ±10 V\) in a row from t=0\.2500 s", path, ["b"])
 
 
 def test_many_short_nan_runs_rejected(tmp_path):
@@ -279,9 +279,9 @@ def test_too_short(good_csv):
     ("col", "kw", "match"),
     [
         ("biceps (furlongs)", {}, "unknown sEMG unit 'furlongs'"),
-        ("biceps", {"emg_unit": "kV"}, "unknown emg_unit 'kV'"),
-        ("biceps_mv", {"emg_unit": "V"}, "labelled mv but emg_unit='V'"),
-        ("biceps_counts", {"emg_unit": "V"}, "labelled counts but emg_unit='V'"),
+        ("biceps", {"emg_unit": "kV"}, "unknown --emg-unit 'kV'"),
+        ("biceps_mv", {"emg_unit": "V"}, "labelled mv but --emg-unit V"),
+        ("biceps_counts", {"emg_unit": "V"}, "labelled counts but --emg-unit V"),
         ("biceps", {}, "sEMG column 'biceps' has no unit"),
         ("biceps_deg", {}, "unknown sEMG unit 'deg'"),
         ("biceps_deg", {"emg_unit": "mV"}, "unknown sEMG unit 'deg'"),
@@ -296,7 +296,7 @@ def test_bad_force_units(tmp_path):
     cols = {"time_s": np.arange(1000) / 1000.0, "b_v": np.zeros(1000), "grip_kgf": np.ones(1000), "grip2": np.ones(1000)}
     path = write_csv(tmp_path / "r.csv", cols)
     one_line_error("unknown force unit 'kgf'", path, ["b"], "grip")
-    one_line_error("unknown force_unit 'kgf'", path, ["b"], "grip2", force_unit="kgf")
+    one_line_error("unknown --force-unit 'kgf'", path, ["b"], "grip2", force_unit="kgf")
     one_line_error("force column 'grip2' has no unit", path, ["b"], "grip2")
 
 

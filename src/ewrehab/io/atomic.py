@@ -1,0 +1,122 @@
+"""Writing outputs so that no reader ever sees a partial result, and no input is overwritten.
+
+Every file the package writes (recordings, fused CSVs, model JSON, report pages, tables and
+figures) goes to a temporary name in the target's own folder and is renamed onto the target
+only when complete (``os.replace`` is atomic within a file system). On any exception,
+including ``KeyboardInterrupt``, the temporary file is removed and the target is untouched.
+A report folder is built in a hidden staging folder beside it and moved in file by file at the
+end, its ``index.html`` pages last, so an interrupted run leaves neither a partial report nor
+a mix of old and new files behind an old index.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import tempfile
+from collections.abc import Iterable, Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+from ..errors import UserInputError
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+def _temp_beside(target: Path) -> Path:
+    parent = target.parent
+    if not parent.is_dir():
+        raise UserInputError(f"output folder does not exist: {parent}")
+    # keep the suffix: writers such as matplotlib choose the format from it
+    fd, tmp = tempfile.mkstemp(prefix=f".{target.stem}.", suffix=f".part{target.suffix}", dir=parent)
+    os.close(fd)
+    os.chmod(tmp, 0o666 & ~_umask())
+    return Path(tmp)
+
+
+@contextmanager
+def atomic_paths(targets: Iterable[str | Path]) -> Iterator[list[Path]]:
+    """Temporary paths beside ``targets``, renamed onto them together when the block succeeds."""
+    targets = [Path(t) for t in targets]
+    temps: list[Path] = []
+    try:
+        for t in targets:
+            temps.append(_temp_beside(t))
+        yield temps
+        for tmp, t in zip(temps, targets):
+            os.replace(tmp, t)
+    finally:
+        for tmp in temps:
+            tmp.unlink(missing_ok=True)
+
+
+@contextmanager
+def atomic_path(target: str | Path) -> Iterator[Path]:
+    """One temporary path beside ``target``, renamed onto it when the block succeeds."""
+    with atomic_paths([target]) as (tmp,):
+        yield tmp
+
+
+def write_text(target: str | Path, text: str) -> Path:
+    """Write ``text`` (UTF-8) to ``target`` atomically; returns ``target``."""
+    with atomic_path(target) as tmp:
+        tmp.write_text(text, encoding="utf-8")
+    return Path(target)
+
+
+def write_json(target: str | Path, obj) -> Path:
+    """Write ``obj`` as strict JSON (no NaN or Infinity, which are not JSON) atomically."""
+    try:
+        text = json.dumps(obj, indent=2, allow_nan=False) + "\n"
+    except ValueError:
+        raise UserInputError(f"refusing to write {Path(target).name}: it would hold a non-finite number") from None
+    return write_text(target, text)
+
+
+@contextmanager
+def staged_dir(target: str | Path) -> Iterator[Path]:
+    """A hidden staging folder beside ``target`` whose files are moved into ``target`` (created if
+    needed, other files in it kept) when the block succeeds, ``index.html`` pages last."""
+    target = Path(target)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    stage = Path(tempfile.mkdtemp(prefix=f".{target.name}.", suffix=".part", dir=target.parent))
+    try:
+        yield stage
+        files = sorted((p for p in stage.rglob("*") if p.is_file()),
+                       key=lambda p: (p.name == "index.html", -len(p.parts)))
+        for p in files:
+            dest = target / p.relative_to(stage)
+            dest.parent.mkdir(parents=True, exist_ok=True)
+            os.replace(p, dest)
+    finally:
+        shutil.rmtree(stage, ignore_errors=True)
+
+
+def _same(a: Path, b: Path) -> bool:
+    if a.resolve() == b.resolve():
+        return True
+    try:
+        return os.path.samefile(a, b)  # hard links
+    except OSError:
+        return False
+
+
+def refuse_overwrite(outputs: dict[str, Path], inputs: Iterable[Path]) -> None:
+    """Raise a one-line error if an output (``{flag or description: path}``) resolves to an input,
+    through a symlink, a hard link or another spelling of the same path, or two outputs coincide."""
+    inputs = [Path(p) for p in inputs]
+    seen: list[tuple[str, Path]] = []
+    for what, out in outputs.items():
+        out = Path(out)
+        for inp in inputs:
+            if _same(out, inp):
+                raise UserInputError(f"{what} {out} is the input file {inp}; refusing to overwrite it (choose another --out)")
+        for other, p in seen:
+            if _same(out, p):
+                raise UserInputError(f"{what} {out} and {other} are the same file; choose another --out")
+        seen.append((what, out))

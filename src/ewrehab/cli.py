@@ -1,7 +1,9 @@
-"""Command line: ``ewrehab fusion | calibrate | fuse``.
+"""Command line: ``ewrehab fusion | calibrate | fuse | tracking | compliance | reproduce``.
 
 User errors (bad files, columns, units, parameters) print one line to stderr and exit with
-code 2; nothing already written is removed.
+code 2; Ctrl-C prints one line and exits with 130. Every output appears only when complete
+(see :mod:`ewrehab.io.atomic`), so neither leaves a partial file, and nothing already written
+is removed. The offline workflows themselves live in :mod:`ewrehab.offline`.
 """
 
 from __future__ import annotations
@@ -20,10 +22,12 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.table import Table
 
 from .errors import UserInputError
+from .io.atomic import staged_dir
 
-app = typer.Typer(add_completion=False, no_args_is_help=True,
+app = typer.Typer(add_completion=False, no_args_is_help=True, context_settings={"help_option_names": ["-h", "--help"]},
                   help="ewrehab: force-sEMG intention fusion for an elbow-wrist rehabilitation robot.")
 err = Console(stderr=True)
+_JSON_HELP = "print one JSON object on stdout instead of text"
 out = Console()
 
 
@@ -36,7 +40,7 @@ def _one_line(e: BaseException) -> str:
 
 
 def user_errors(fn):
-    """Turn user errors into a one-line message and exit code 2."""
+    """Turn user errors into a one-line message and exit code 2, Ctrl-C into one line and 130."""
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
         try:
@@ -44,22 +48,16 @@ def user_errors(fn):
         except (UserInputError, ValidationError, OSError) as e:
             err.print(f"error: {_one_line(e)}", markup=False, highlight=False, soft_wrap=True)
             raise typer.Exit(2) from None
+        except KeyboardInterrupt:
+            err.print("interrupted; nothing written", markup=False, highlight=False)
+            raise typer.Exit(130) from None
     return wrapper
 
 
-def _clean(v):
-    """JSON-safe value: NaN/inf become null."""
-    if isinstance(v, float) and not math.isfinite(v):
-        return None
-    if isinstance(v, dict):
-        return {k: _clean(x) for k, x in v.items()}
-    if isinstance(v, (list, tuple)):
-        return [_clean(x) for x in v]
-    return v
-
-
 def _print_json(obj) -> None:
-    sys.stdout.write(json.dumps(_clean(obj)) + "\n")
+    from .io.atomic import json_safe
+
+    sys.stdout.write(json.dumps(json_safe(obj)) + "\n")
 
 
 def _f(v, nd=2) -> str:
@@ -71,10 +69,10 @@ def _f(v, nd=2) -> str:
 def fusion(
     seed: Annotated[int, typer.Option(help="virtual subject seed")] = 0,
     cycles: Annotated[int, typer.Option(help="force cycles (the first 10 calibrate)")] = 30,
-    out_dir: Annotated[Path, typer.Option("--out", help="report folder")] = Path("report"),
-    as_json: Annotated[bool, typer.Option("--json", help="print one JSON object")] = False,
+    out_dir: Annotated[Path, typer.Option("--out", help="report folder")] = Path("report/fusion"),
+    as_json: Annotated[bool, typer.Option("--json", help=_JSON_HELP)] = False,
     rms_window_ms: Annotated[float, typer.Option(help="Eq 16 RMS window, ms")] = 100.0,
-    threshold: Annotated[float, typer.Option(help="intention threshold, N")] = 2.0,
+    threshold: Annotated[float, typer.Option("--threshold-n", "--threshold", help="intention threshold, N")] = 2.0,
 ) -> None:
     """Run the fusion experiment on the virtual subject: Table 1 and the lead time (Eq 31)."""
     from .experiments.fusion import PAPER_LEAD_MS, PAPER_TABLE1, FusionExperimentConfig, run_fusion_experiment, total_samples
@@ -88,7 +86,9 @@ def fusion(
     with Progress(TextColumn("fusion"), BarColumn(), TimeRemainingColumn(), console=err, disable=not show) as bar:
         task = bar.add_task("fusion", total=total_samples(cfg))
         result = run_fusion_experiment(cfg, progress=lambda n: bar.advance(task, n))
-    index = write_report(result, out_dir)
+    with staged_dir(out_dir) as stage:
+        write_report(result, stage)
+    index = out_dir / "index.html"
     rows = result.table1()
     if as_json:
         _print_json({"table1": [{k: r[k] for k in ("gain", "start_force_n", "end_force_n", "duration_s", "lead_time_ms",
@@ -115,108 +115,101 @@ def fusion(
     out.print(f"report: {index}")
 
 
-def _signal_chain_config(fs_hz: float, rms_window_ms: float, notch_hz: Optional[float], **kw):
-    from .fusion.chain import ChainConfig
+FsOpt = Annotated[Optional[float], typer.Option("--fs-hz", "--fs", help="sampling rate, Hz, if there is no time column (or with --no-time)")]
+TimeColOpt = Annotated[Optional[str], typer.Option("--time-col", help="the time column, when its name is not recognised")]
+NoTimeOpt = Annotated[bool, typer.Option("--no-time", help="ignore the time column (e.g. jittery); the rate comes from --fs-hz or the header")]
+EmgUnitOpt = Annotated[Optional[str], typer.Option("--emg-unit", help="V, mV, uV or counts, when the column name has no unit")]
+ForceUnitOpt = Annotated[Optional[str], typer.Option("--force-unit", help="N or kN, when the column name has no unit")]
 
-    return ChainConfig(fs_hz=fs_hz, rms_window_ms=rms_window_ms, notch_hz=notch_hz, **kw)
+
+def _print_notes(notes: list[str], warnings: list[str] = ()) -> None:
+    for n in notes:
+        out.print(f"note: {n}", markup=False, highlight=False, soft_wrap=True)
+    for w in warnings:
+        err.print(f"warning: {w}", markup=False, highlight=False, soft_wrap=True)
 
 
 @app.command()
 @user_errors
 def calibrate(
-    rec_path: Annotated[Path, typer.Argument(metavar="REC", help="recording: CSV, Parquet or XDF")],
-    emg: Annotated[str, typer.Option(help="sEMG column")],
-    force: Annotated[str, typer.Option(help="force column (N)")],
+    rec_path: Annotated[Path, typer.Argument(metavar="REC", help="recording: CSV/TSV/TXT, Parquet, XDF or C3D")],
+    emg: Annotated[list[str], typer.Option(help="sEMG column; repeat for several channels (one model each)")],
+    force: Annotated[list[str], typer.Option(help="force column (N); once, or once per --emg")],
+    direction: Annotated[Optional[list[int]], typer.Option(
+        help="+1 or -1 per --emg: the joint direction the muscle drives (e.g. supinator +1, pronator -1)")] = None,
+    from_s: Annotated[Optional[list[float]], typer.Option("--from", help="fit from this time, s (repeat with --to for several segments)")] = None,
+    to_s: Annotated[Optional[list[float]], typer.Option("--to", help="fit up to this time, s")] = None,
     model_out: Annotated[Path, typer.Option("--out", help="model JSON to write")] = Path("model.json"),
-    fs: Annotated[Optional[float], typer.Option("--fs", help="sampling rate, Hz, if there is no time column")] = None,
-    emg_unit: Annotated[Optional[str], typer.Option(help="V, mV or uV, when the column name has no suffix")] = None,
-    force_unit: Annotated[Optional[str], typer.Option(help="N or kN, when the column name has no suffix")] = None,
+    fs: FsOpt = None,
+    time_col: TimeColOpt = None,
+    no_time: NoTimeOpt = False,
+    emg_unit: EmgUnitOpt = None,
+    force_unit: ForceUnitOpt = None,
     rms_window_ms: Annotated[float, typer.Option(help="Eq 16 RMS window, ms")] = 100.0,
-    notch_hz: Annotated[Optional[float], typer.Option(help="mains notch, Hz (0 for none)")] = 50.0,
-    as_json: Annotated[bool, typer.Option("--json")] = False,
+    notch_hz: Annotated[Optional[float], typer.Option(help="mains notch, Hz; 0 for none; default: the detected 50/60 Hz line")] = None,
+    as_json: Annotated[bool, typer.Option("--json", help=_JSON_HELP)] = False,
 ) -> None:
-    """Fit the quadratic sEMG RMS -> force model (Eq 16) on a recording."""
-    from .io.recordings import load_recording
-    from .sensing.emg_force import QuadraticForceModel
+    """Fit the quadratic sEMG RMS -> force model (Eq 16) on a recording, one per sEMG channel."""
+    from .io.atomic import refuse_overwrite
+    from .offline import calibrate as run_calibrate
 
-    rec = load_recording(rec_path, [emg], force, fs_hz=fs, emg_unit=emg_unit, force_unit=force_unit,
-                         min_duration_s=2 * rms_window_ms * 1e-3)
-    cc = _signal_chain_config(rec.fs_hz, rms_window_ms, notch_hz or None)
-    model = QuadraticForceModel(muscle=rec.emg_names[0]).fit(cc.emg_rms(rec.emg[:, 0]), rec.force)
-    d = model.save(model_out, extra={"fs_hz": rec.fs_hz, "rms_window_ms": rms_window_ms, "notch_hz": cc.notch_hz})
+    refuse_overwrite({"--out": model_out}, [rec_path])
+    cal = run_calibrate(rec_path, emg, force, direction=direction, from_s=from_s, to_s=to_s, fs_hz=fs,
+                        time_col=time_col, no_time=no_time, emg_unit=emg_unit, force_unit=force_unit,
+                        rms_window_ms=rms_window_ms, notch_hz=notch_hz)
+    d = cal.save(model_out)
     if as_json:
-        _print_json(d | {"out": str(model_out)})
-    else:
+        _print_json(d | {"out": str(model_out), "notes": cal.notes})
+        return
+    for model, col in zip(cal.models, cal.force_columns):
         a0, a1, a2 = model.coef_
-        out.print(f"F = {a0:.4g} + {a1:.4g}*RMS + {a2:.4g}*RMS^2 (RMS in V), R^2 = {model.r2_:.3f}, "
-                  f"residual SD = {model.residual_sd_n:.3f} N, n = {model.n_samples_}")
-        out.print(f"model: {model_out}")
+        sign = "" if model.direction > 0 else "-"
+        out.print(f"{model.muscle} -> {sign}{col}: F = {a0:.4g} + {a1:.4g}*RMS + {a2:.4g}*RMS^2 (RMS in V), "
+                  f"R^2 = {model.r2_:.3f}, residual SD = {model.residual_sd_n:.3f} N, n = {model.n_samples_}")
+    _print_notes(cal.notes)
+    out.print(f"model: {model_out}")
 
 
 @app.command()
 @user_errors
 def fuse(
-    rec_path: Annotated[Path, typer.Argument(metavar="REC", help="recording: CSV, Parquet or XDF")],
+    rec_path: Annotated[Path, typer.Argument(metavar="REC", help="recording: CSV/TSV/TXT, Parquet, XDF or C3D")],
     model_path: Annotated[Path, typer.Option("--model", help="model JSON from `ewrehab calibrate`")],
     gain: Annotated[float, typer.Option(help="Kalman gain per fusion period, (0, 1]")] = 0.4,
-    threshold: Annotated[float, typer.Option(help="intention threshold, force units (N)")] = 2.0,
-    fs: Annotated[Optional[float], typer.Option("--fs", help="sampling rate, Hz, if there is no time column")] = None,
-    emg: Annotated[Optional[str], typer.Option(help="sEMG column (default: the model's)")] = None,
-    force: Annotated[str, typer.Option(help="force column (N)")] = "force",
-    emg_unit: Annotated[Optional[str], typer.Option(help="V, mV or uV, when the column name has no suffix")] = None,
-    force_unit: Annotated[Optional[str], typer.Option(help="N or kN, when the column name has no suffix")] = None,
+    threshold: Annotated[float, typer.Option("--threshold-n", "--threshold", help="intention threshold, N")] = 2.0,
+    fs: FsOpt = None,
+    emg: Annotated[Optional[list[str]], typer.Option(help="sEMG column, once per model (default: the models')")] = None,
+    force: Annotated[Optional[list[str]], typer.Option(help="force column (N), once per fused channel (default: the models')")] = None,
+    time_col: TimeColOpt = None,
+    no_time: NoTimeOpt = False,
+    emg_unit: EmgUnitOpt = None,
+    force_unit: ForceUnitOpt = None,
     fusion_period_ms: Annotated[float, typer.Option(help="period over which the gain applies, ms")] = 50.0,
-    hysteresis: Annotated[float, typer.Option(help="intention hysteresis, N")] = 0.0,
+    hysteresis: Annotated[float, typer.Option("--hysteresis-n", "--hysteresis", help="intention hysteresis, N")] = 0.0,
     min_duration_ms: Annotated[float, typer.Option(help="intention minimum duration, ms")] = 20.0,
-    fused_out: Annotated[Path, typer.Option("--out", help="CSV of the fused force and intent")] = Path("fused.csv"),
-    as_json: Annotated[bool, typer.Option("--json")] = False,
+    fused_out: Annotated[Path, typer.Option("--out", help="CSV of the fused force and intent (events beside it)")] = Path("fused.csv"),
+    as_json: Annotated[bool, typer.Option("--json", help=_JSON_HELP)] = False,
 ) -> None:
-    """Run the sensing and fusion chain on a recording; write the fused force and events."""
-    import pandas as pd
+    """Run the sensing and fusion chain on a recording, in blocks; write the fused force and events."""
+    from .offline import fuse as run_fuse
 
-    from .experiments.metrics import evaluate_fusion, segments_from_events
-    from .fusion.chain import FusedChannel, IntentionChain
-    from .fusion.intention import detect_intention
-    from .io.recordings import load_recording
-    from .sensing.emg_force import QuadraticForceModel
-
-    model = QuadraticForceModel.load(model_path)
-    meta = model.extra_
-    rms_window_ms = float(meta.get("rms_window_ms", 100.0))
-    rec = load_recording(rec_path, [emg or model.muscle], force, fs_hz=fs, emg_unit=emg_unit, force_unit=force_unit,
-                         min_duration_s=2 * rms_window_ms * 1e-3)
-    cc = _signal_chain_config(rec.fs_hz, rms_window_ms, meta.get("notch_hz", 50.0), gain=gain,
-                              fusion_period_ms=fusion_period_ms, threshold_n=threshold, hysteresis_n=hysteresis,
-                              min_duration_ms=min_duration_ms)
-    chain = IntentionChain(cc, [FusedChannel(rec.emg_names[0], [(0, model)])], n_emg=1)
-    chain.reset(f0=float(rec.force[0]))
-    res = chain.process_block(rec.emg, f_measured=rec.force.reshape(-1, 1))
-    t_end = float(rec.t[-1])
-    fused_segs = segments_from_events(chain.events[0], t_end)
-    force_segs = segments_from_events(detect_intention(rec.force, rec.fs_hz, threshold=threshold, hysteresis=hysteresis,
-                                                       min_duration_ms=min_duration_ms)[1], t_end)
-    ind = evaluate_fusion(rec.t, rec.force, fused_segs, force_segs)
-    pd.DataFrame({"time_s": rec.t, "force_n": rec.force, "emg_force_n": res.f_emg[:, 0], "fused_n": res.fused[:, 0],
-                  "intent": res.intent[:, 0]}).to_csv(fused_out, index=False)
-    events_path = fused_out.with_name(fused_out.stem + "_events.csv")
-    pd.DataFrame([{"kind": e.kind, "direction": e.direction, "time_s": e.time_s} for e in chain.events[0]],
-                 columns=["kind", "direction", "time_s"]).to_csv(events_path, index=False)
-    summary = {
-        "lead_time_ms": 1e3 * ind.lead_time_s, "start_lead_ms": 1e3 * ind.start_lead_s,
-        "end_lead_ms": 1e3 * ind.end_lead_s, "cycles": ind.cycles, "false_onsets": ind.false_onsets,
-        "start_force_n": ind.start_force_n, "end_force_n": ind.end_force_n, "duration_s": ind.duration_s,
-        "gain": gain, "threshold_n": threshold, "fs_hz": rec.fs_hz,
-        "per_cycle": [{"fused_start_s": c.fused.start_s, "fused_end_s": c.fused.end_s,
-                       "force_only_start_s": c.force_only.start_s, "force_only_end_s": c.force_only.end_s,
-                       "start_lead_ms": 1e3 * c.start_lead_s, "end_lead_ms": 1e3 * c.end_lead_s} for c in ind.leads],
-        "notes": rec.notes, "out": str(fused_out), "events": str(events_path),
-    }
+    show = not as_json and err.is_terminal
+    with Progress(TextColumn("fuse"), BarColumn(), TimeRemainingColumn(), console=err, disable=not show) as bar:
+        task = bar.add_task("fuse", total=None)
+        res = run_fuse(rec_path, model_path, fused_out, emg=emg, force=force, gain=gain, threshold_n=threshold,
+                       hysteresis_n=hysteresis, min_duration_ms=min_duration_ms, fusion_period_ms=fusion_period_ms,
+                       fs_hz=fs, time_col=time_col, no_time=no_time, emg_unit=emg_unit, force_unit=force_unit,
+                       progress=lambda n: bar.advance(task, n))
+    summary = res.summary()
     if as_json:
         _print_json(summary)
-    else:
-        out.print(f"{ind.cycles} cycles, lead {_f(summary['lead_time_ms'], 1)} ms (start {_f(summary['start_lead_ms'], 1)}, "
-                  f"end {_f(summary['end_lead_ms'], 1)}), false onsets {ind.false_onsets}")
-        out.print(f"fused force: {fused_out}; events: {events_path}")
+        return
+    for c in summary["channels"]:
+        name = "" if len(summary["channels"]) == 1 else f"{c['channel']}: "
+        out.print(f"{name}{c['cycles']} cycles, lead {_f(c['lead_time_ms'], 1)} ms (start {_f(c['start_lead_ms'], 1)}, "
+                  f"end {_f(c['end_lead_ms'], 1)}), false onsets {c['false_onsets']}")
+    _print_notes(res.notes, res.warnings)
+    out.print(f"fused force: {res.out}; events: {res.events}")
 
 
 def _progress_printer(show: bool):
@@ -246,7 +239,7 @@ def tracking(
     seed: Annotated[int, typer.Option(help="plant model-error and tuner seed")] = 0,
     quick: Annotated[bool, typer.Option(help="a few seconds of simulation, tiny tuning budget")] = False,
     out_dir: Annotated[Path, typer.Option("--out", help="report folder")] = Path("report/tracking"),
-    as_json: Annotated[bool, typer.Option("--json", help="print one JSON object")] = False,
+    as_json: Annotated[bool, typer.Option("--json", help=_JSON_HELP)] = False,
 ) -> None:
     """Tune PD, AF-PID and DE-SMC by one IPSO budget, then Table 2 on other scenarios (Figs 10-11)."""
     from .experiments.tracking import run_tracking, tune_controllers
@@ -256,8 +249,9 @@ def tracking(
     prog = _progress_printer(not as_json and err.is_terminal)
     tuning = tune_controllers(seed=seed, quick=quick, progress=prog)
     res = run_tracking(tuning, seed=seed, quick=quick, progress=prog)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    index = write_page(out_dir, "Trajectory tracking", tracking_section(res, out_dir))
+    with staged_dir(out_dir) as stage:
+        write_page(stage, "Trajectory tracking", tracking_section(res, stage))
+    index = out_dir / "index.html"
     if as_json:
         _print_json({"table2": _table2_rows(res), "fig10": res.fig10, "budget": res.budget,
                      "tuned": [{"controller": t.name, "gains": dict(zip(t.names, t.gains.tolist())), "cost": t.cost}
@@ -275,7 +269,7 @@ def compliance(
     quick: Annotated[bool, typer.Option(help="a few seconds of simulation, tiny tuning budget")] = False,
     gain: Annotated[float, typer.Option(help="Kalman gain of the fused input")] = 0.4,
     out_dir: Annotated[Path, typer.Option("--out", help="report folder")] = Path("report/compliance"),
-    as_json: Annotated[bool, typer.Option("--json", help="print one JSON object")] = False,
+    as_json: Annotated[bool, typer.Option("--json", help=_JSON_HELP)] = False,
 ) -> None:
     """Active training per joint: t_pos, t_neg and lambda (Eq 32, Table 3); variable damping."""
     from .experiments.compliance import run_compliance
@@ -288,8 +282,9 @@ def compliance(
     prog = _progress_printer(not as_json and err.is_terminal)
     tuning = tune_controllers(seed=seed, quick=quick, progress=prog)
     res = run_compliance(tuning.controllers, tuning.controllers["PD"], seed=seed, quick=quick, gain=gain, progress=prog)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    index = write_page(out_dir, "Compliance control", compliance_section(res, out_dir))
+    with staged_dir(out_dir) as stage:
+        write_page(stage, "Compliance control", compliance_section(res, stage))
+    index = out_dir / "index.html"
     if as_json:
         _print_json({"table3": _table3_rows(res), "t_react_ms": res.t_react_ms,
                      "variable_damping": res.variable_damping, "report": str(index)})
@@ -304,8 +299,8 @@ def compliance(
 def reproduce(
     seed: Annotated[int, typer.Option(help="subject, plant and tuner seed")] = 0,
     quick: Annotated[bool, typer.Option(help="short runs for a smoke test")] = False,
-    out_dir: Annotated[Path, typer.Option("--out", help="report folder")] = Path("report"),
-    as_json: Annotated[bool, typer.Option("--json", help="print one JSON object")] = False,
+    out_dir: Annotated[Path, typer.Option("--out", help="report folder")] = Path("report/reproduce"),
+    as_json: Annotated[bool, typer.Option("--json", help=_JSON_HELP)] = False,
 ) -> None:
     """Fusion, tracking and compliance: Tables 1-3 beside the paper's in one report."""
     from .experiments.compliance import run_compliance
@@ -316,16 +311,17 @@ def reproduce(
 
     prog = _progress_printer(not as_json and err.is_terminal)
     fusion_res = run_fusion_experiment(FusionExperimentConfig(seed=seed, cycles=14 if quick else 30))
-    write_report(fusion_res, out_dir / "fusion")
     if prog:
         prog("fusion done")
     tuning = tune_controllers(seed=seed, quick=quick, progress=prog)
     track = run_tracking(tuning, seed=seed, quick=quick, progress=prog)
     comp = run_compliance(tuning.controllers, tuning.controllers["PD"], seed=seed, quick=quick, progress=prog)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    body = (reproduce_summary(fusion_res, track, comp) + tracking_section(track, out_dir)
-            + compliance_section(comp, out_dir))
-    index = write_page(out_dir, "ewrehab: the paper's Tables 1-3 from simulation", body)
+    with staged_dir(out_dir) as stage:  # the whole report, fusion/ included, appears only when complete
+        write_report(fusion_res, stage / "fusion")
+        body = (reproduce_summary(fusion_res, track, comp) + tracking_section(track, stage)
+                + compliance_section(comp, stage))
+        write_page(stage, "ewrehab: the paper's Tables 1-3 from simulation", body)
+    index = out_dir / "index.html"
     if as_json:
         _print_json({"table1": fusion_res.table1(), "table2": _table2_rows(track), "table3": _table3_rows(comp),
                      "t_react_ms": comp.t_react_ms, "variable_damping": comp.variable_damping, "report": str(index)})

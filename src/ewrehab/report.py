@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import csv
 import html
-import json
 from pathlib import Path
 
 import matplotlib
@@ -15,6 +14,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from .experiments.fusion import PAPER_LEAD_MS, PAPER_TABLE1, FusionResult  # noqa: E402
+from .io.atomic import atomic_path, write_json, write_text  # noqa: E402
 
 MV_PER_V = 1e3
 
@@ -28,10 +28,13 @@ def _window(result: FusionResult, n_cycles: int = 3) -> slice:
 
 
 def save_figure(fig, path: Path) -> str:
-    """Save and close a figure; returns the file name."""
+    """Save (atomically) and close a figure; returns the file name."""
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    try:
+        with atomic_path(path) as tmp:
+            fig.savefig(tmp, dpi=110)
+    finally:
+        plt.close(fig)
     return path.name
 
 
@@ -102,12 +105,12 @@ def write_report(result: FusionResult, out: str | Path) -> Path:
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     rows = result.table1()
-    (out / "table1.json").write_text(json.dumps({"table1": rows, "paper_table1": PAPER_TABLE1}, indent=2) + "\n")
-    with (out / "table1.csv").open("w", newline="") as fh:
+    write_json(out / "table1.json", {"table1": rows, "paper_table1": PAPER_TABLE1}, nan_as_null=True)
+    with atomic_path(out / "table1.csv") as tmp, tmp.open("w", newline="") as fh:
         w = csv.DictWriter(fh, fieldnames=list(rows[0]))
         w.writeheader()
         w.writerows(rows)
-    with (out / "lead_per_cycle.csv").open("w", newline="") as fh:
+    with atomic_path(out / "lead_per_cycle.csv") as tmp, tmp.open("w", newline="") as fh:
         w = csv.writer(fh)
         w.writerow(["gain", "cycle", "fused_start_s", "fused_end_s", "force_only_start_s", "force_only_end_s",
                     "start_lead_ms", "end_lead_ms"])
@@ -160,13 +163,11 @@ def figures_html(figs: dict[str, str]) -> str:
 
 
 def write_page(out: Path, title: str, body: str) -> Path:
-    """Write ``out/index.html`` with the shared style; returns its path."""
+    """Write ``out/index.html`` (atomically) with the shared style; returns its path."""
     out.mkdir(parents=True, exist_ok=True)
     page = f"""<!doctype html><html><head><meta charset="utf-8"><title>{html.escape(title)}</title>
 <style>body{{font-family:sans-serif;max-width:64em;margin:2em auto}}table{{border-collapse:collapse}}
 td,th{{border:1px solid #999;padding:2px 6px;text-align:right}}img{{max-width:100%}}</style></head><body>
 <h1>{html.escape(title)}</h1>{body}</body></html>
 """
-    path = out / "index.html"
-    path.write_text(page)
-    return path
+    return write_text(out / "index.html", page)

@@ -4,7 +4,6 @@ variable-damping comparison, and figures like the paper's Figs 10, 11 and 15."""
 from __future__ import annotations
 
 import html
-import json
 from pathlib import Path
 
 from .report import figures_html, fmt, save_figure  # first: selects matplotlib's Agg backend
@@ -15,6 +14,7 @@ import numpy as np  # noqa: E402
 from .control.types import JOINTS  # noqa: E402
 from .experiments.compliance import PAPER_TABLE3, ComplianceResult  # noqa: E402
 from .experiments.tracking import PAPER_TABLE2, TrackingResult  # noqa: E402
+from .io.atomic import write_json  # noqa: E402
 
 
 def tracking_figures(res: TrackingResult, out: Path) -> dict[str, str]:
@@ -63,7 +63,7 @@ def compliance_figures(res: ComplianceResult, out: Path) -> dict[str, str]:
 
 def tracking_section(res: TrackingResult, out: Path) -> str:
     """HTML for Table 2 beside the paper's, the tuning budget and gains; writes figures and JSON."""
-    (out / "table2.json").write_text(json.dumps({"table2": res.table2, "fig10": res.fig10}, indent=2) + "\n")
+    write_json(out / "table2.json", {"table2": res.table2, "fig10": res.fig10}, nan_as_null=True)
     rows = []
     for r in res.table2:
         p = PAPER_TABLE2[r["controller"]]
@@ -84,8 +84,8 @@ disturbance seeds. Trajectories are minimum-jerk profiles within human ranges, n
 
 def compliance_section(res: ComplianceResult, out: Path) -> str:
     """HTML for Table 3 beside the paper's and the variable-damping comparison; writes figures and JSON."""
-    (out / "table3.json").write_text(json.dumps({"table3": res.table3, "t_react_ms": res.t_react_ms,
-                                                 "variable_damping": res.variable_damping}, indent=2) + "\n")
+    write_json(out / "table3.json", {"table3": res.table3, "t_react_ms": res.t_react_ms,
+                                     "variable_damping": res.variable_damping}, nan_as_null=True)
     rows = []
     for r in res.table3:
         p = PAPER_TABLE3[r["controller"]][JOINTS.index(r["joint"])]

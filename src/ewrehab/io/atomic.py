@@ -12,6 +12,7 @@ a mix of old and new files behind an old index.
 from __future__ import annotations
 
 import json
+import math
 import os
 import shutil
 import tempfile
@@ -69,10 +70,22 @@ def write_text(target: str | Path, text: str) -> Path:
     return Path(target)
 
 
-def write_json(target: str | Path, obj) -> Path:
-    """Write ``obj`` as strict JSON (no NaN or Infinity, which are not JSON) atomically."""
+def json_safe(v):
+    """``v`` with NaN and infinities (not JSON) replaced by None, in nested dicts and lists."""
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    if isinstance(v, dict):
+        return {k: json_safe(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [json_safe(x) for x in v]
+    return v
+
+
+def write_json(target: str | Path, obj, nan_as_null: bool = False) -> Path:
+    """Write ``obj`` as strict JSON atomically. NaN and Infinity are not JSON: they are refused
+    (a model file must be finite) or, with ``nan_as_null``, written as null (a report's n/a)."""
     try:
-        text = json.dumps(obj, indent=2, allow_nan=False) + "\n"
+        text = json.dumps(json_safe(obj) if nan_as_null else obj, indent=2, allow_nan=False) + "\n"
     except ValueError:
         raise UserInputError(f"refusing to write {Path(target).name}: it would hold a non-finite number") from None
     return write_text(target, text)

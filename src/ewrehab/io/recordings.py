@@ -94,7 +94,7 @@ FLAGS = {"emg_unit": "--emg-unit", "force_unit": "--force-unit", "fs_hz": "--fs-
 @dataclass
 class Recording:
     """A recording on a uniform grid: ``fs_hz`` Hz, ``t`` (n,) s from 0, ``emg`` (n, k) V,
-    ``force`` (n,) N or None.
+    ``force`` (n,) N (or (n, m) for several force columns) or None.
 
     ``emg_names`` are the channel names without unit suffix; ``extra`` holds the other numeric
     columns of the file as stored (name as in the file, unit not converted); ``notes`` says what
@@ -115,8 +115,8 @@ class Recording:
         n = len(self.t)
         if self.emg.shape != (n, len(self.emg_names)):
             raise ValueError(f"emg has shape {self.emg.shape}, expected ({n}, {len(self.emg_names)})")
-        if self.force is not None and self.force.shape != (n,):
-            raise ValueError(f"force has shape {self.force.shape}, expected ({n},)")
+        if self.force is not None and (self.force.ndim not in (1, 2) or self.force.shape[0] != n):
+            raise ValueError(f"force has shape {self.force.shape}, expected ({n},) or ({n}, m)")
 
     @property
     def duration_s(self) -> float:
@@ -769,7 +769,7 @@ def _open_blocks(path: Path, time_col: str | None, no_time: bool, notes: list[st
 def open_recording(
     path: str | Path,
     emg: list[str],
-    force: str | None = None,
+    force: str | list[str] | None = None,
     fs_hz: float | None = None,
     time_col: str | None = None,
     emg_unit: str | None = None,
@@ -780,7 +780,8 @@ def open_recording(
     extras: bool = True,
 ) -> RecordingReader:
     """Check a recording and prepare to read sEMG columns ``emg`` (and the ``force`` column)
-    block by block from a CSV/TSV/TXT, Parquet, XDF or C3D file.
+    block by block from a CSV/TSV/TXT, Parquet, XDF or C3D file. ``force`` may list several
+    force columns; the blocks' ``force`` is then (n, m) instead of (n,).
 
     Columns are named as in the file, with or without their unit suffix (``biceps`` finds
     ``biceps_mv``), case-insensitively if unambiguous; in XDF they are the channel labels
@@ -812,8 +813,8 @@ def open_recording(
     if not first_block.is_xdf:
         _choose_time(first_block, time_col, no_time, first_j)
     used = [(_find(blocks, nm, "emg", "--emg"), "sEMG") for nm in emg]
-    if force is not None:
-        used.append((_find(blocks, force, "force", "--force"), "force"))
+    forces = [] if force is None else [force] if isinstance(force, str) else list(force)
+    used += [(_find(blocks, f, "force", "--force"), "force") for f in forces]
     seen: set[tuple[int, int]] = set()
     for (b, j), _ in used:
         if (id(b), j) in seen:
@@ -911,10 +912,10 @@ def open_recording(
             for k in pending:
                 pending[k] = pending[k][m:]
             val = {id(c): take[id(c)] if id(c) in take else interp[id(c)][out:out + m] for c in sig_cols}
-            fcol = next((c for c in sig_cols if c.role == "force"), None)
+            fvals = [val[id(c)] for c in sig_cols if c.role == "force"]
+            f = None if not fvals else fvals[0] if isinstance(force, str) else np.column_stack(fvals)
             extra = {c.block.names[c.j]: take[id(c)] for c in ref_cols if c.role == "extra" and extra_ok[id(c)]}
-            yield RecordingBlock(out, np.column_stack([val[id(c)] for c in sig_cols if c.role == "sEMG"]),
-                                 None if fcol is None else val[id(fcol)], extra)
+            yield RecordingBlock(out, np.column_stack([val[id(c)] for c in sig_cols if c.role == "sEMG"]), f, extra)
             out += m
 
         done = 0  # reference samples read
@@ -946,7 +947,7 @@ def open_recording(
         yield from emit(True)
 
     return RecordingReader(fs_hz=fs, n_samples=n, emg_names=names, emg_unit="counts" if all(counts) else "V",
-                           has_force=force is not None, source=str(path), notes=notes, _blocks=gen)
+                           has_force=bool(forces), source=str(path), notes=notes, _blocks=gen)
 
 
 def _reference_rate(ref: _Block, grid: _GridFit | None, fs_hz: float | None, notes: list[str]) -> float:

@@ -117,8 +117,10 @@ class QuadraticForceModel:
     def save(self, path: str | Path, extra: dict | None = None) -> dict:
         """Write the model as JSON, with ``extra`` entries (e.g. how the RMS was computed) beside
         it; returns what was written. :meth:`load` gives the extras back as ``extra_``."""
+        from ..io.atomic import write_json  # strict JSON, written to a temporary name and renamed
+
         d = self.to_dict() | (extra or {})
-        Path(path).write_text(json.dumps(d, indent=2) + "\n")
+        write_json(path, d)
         return d
 
     @classmethod

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from collections.abc import Callable
 from contextlib import ExitStack
 from dataclasses import dataclass, field
@@ -22,8 +23,8 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
-from pydantic import ValidationError
-
+import pyarrow as pa
+import pyarrow.csv as pa_csv
 from .errors import UserInputError
 from .experiments.metrics import FusionIndicators, evaluate_fusion, segments_from_events
 from .fusion.chain import ChainConfig, FusedChannel, IntentionChain
@@ -45,11 +46,13 @@ _FLAGS = {"gain": "--gain", "threshold_n": "--threshold-n", "hysteresis_n": "--h
 def _chain_config(**kw) -> ChainConfig:
     """A ChainConfig whose errors name the flag and quote the user's value."""
     try:
-        return ChainConfig.model_validate(kw)
-    except ValidationError as e:
-        err = e.errors()[0]
-        name = str(err["loc"][0]) if err["loc"] else ""
-        raise UserInputError(f"{_FLAGS.get(name, name)} {kw.get(name)!r}: {err['msg'].lower()}") from None
+        return ChainConfig(**kw)
+    except UserInputError as e:
+        m = re.match(r"invalid \w+: (\w+): (.*?)(?: \(got .*\))?$", str(e))
+        if m is None or m.group(1) not in kw:
+            raise
+        name = m.group(1)
+        raise UserInputError(f"{_FLAGS.get(name, name)} {kw[name]:g}: {m.group(2).lower()}") from None
 
 
 def _check_ms(flag: str, value: float, duration_s: float, fraction: float = 1.0, allow_zero: bool = False) -> None:
@@ -357,9 +360,10 @@ def fuse(recording: str | Path, models: Calibration | str | Path, out: str | Pat
     targets = [] if out is None else [Path(out), events_path(out)]
     with ExitStack() as stack:
         temps = stack.enter_context(atomic_paths(targets)) if targets else []
-        fh = stack.enter_context(open(temps[0], "w", newline="")) if temps else None
-        if fh is not None:
-            fh.write(",".join(cols) + "\n")
+        fh = stack.enter_context(open(temps[0], "wb")) if temps else None
+        if fh is not None:  # pyarrow's CSV writer: C++ speed, floats written to round-trip exactly
+            fh.write((",".join(cols) + "\n").encode())
+            csv_opts = pa_csv.WriteOptions(include_header=False, quoting_style="none")
         tail_f = np.empty((0, m))
         last = None
         for blk in reader.blocks(block_samples):
@@ -392,11 +396,10 @@ def fuse(recording: str | Path, models: Calibration | str | Path, out: str | Pat
                 p = "" if single else nm + "_"
                 frame |= {p + "force_n": f[:, j], p + "emg_force_n": res.f_emg[:, j], p + "fused_n": res.fused[:, j],
                           p + "intent": res.intent[:, j]}
-            df = pd.DataFrame(frame, columns=cols)
             if fh is not None:
-                df.to_csv(fh, header=False, index=False)
+                pa_csv.write_csv(pa.table(frame), fh, csv_opts)
             if keep_samples:
-                kept.append(df)
+                kept.append(pd.DataFrame(frame, columns=cols))
             tail_f = win_f[-back:]
             last = (blk.start + len(f) - 1, f[-1])
             if progress is not None:

@@ -31,6 +31,8 @@ def _umask() -> int:
 
 def _temp_beside(target: Path) -> Path:
     parent = target.parent
+    if target.is_dir():
+        raise UserInputError(f"output {target} is a folder; give a file name")
     if not parent.is_dir():
         raise UserInputError(f"output folder does not exist: {parent}")
     # keep the suffix: writers such as matplotlib choose the format from it

@@ -539,7 +539,8 @@ class _GridFit:
             i = self.n + step_bad[0] + (0 if self.n else 1)
             prev = self.last if i == self.n else rel[i - self.n - 1]
             raise UserInputError(f"time in {self.where} is not strictly increasing at sample {i} "
-                                 f"({prev:.6g} s -> {rel[i - self.n]:.6g} s from start)")
+                                 f"({prev:.6g} s -> {rel[i - self.n]:.6g} s from start; a jittery clock? pass --no-time "
+                                 "and the rate with --fs-hz)")
         i = np.arange(self.n, self.n + len(t), dtype=np.float64)
         self.sum_t += float(np.sum(rel))
         self.sum_it += float(np.dot(i, rel))

@@ -146,11 +146,12 @@ class Calibration:
             notch = d.get("notch_hz", DEFAULT_NOTCH_HZ)
             notch = None if notch in (None, 0) else float(notch)
             fs = float(d.get("fs_hz", math.nan))
+            segs = [(float(lo), float(hi)) for lo, hi in d.get("segments_s", [])]
         except (TypeError, ValueError):
-            raise UserInputError(f"model file {p.name}: rms_window_ms, notch_hz and fs_hz must be numbers") from None
+            raise UserInputError(f"model file {p.name}: rms_window_ms, notch_hz, fs_hz and segments_s must be numbers") from None
         if not (math.isfinite(rms) and 0 < rms <= MAX_WINDOW_MS):
             raise UserInputError(f"model file {p.name}: rms_window_ms {rms:g} is not a window in ms")
-        return cls(models, cols, fs, rms, notch)
+        return cls(models, cols, fs, rms, notch, segments_s=segs)
 
 
 def _segments(from_s: list[float] | None, to_s: list[float] | None, duration_s: float) -> list[tuple[float, float]]:

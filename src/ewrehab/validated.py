@@ -21,4 +21,7 @@ class ValidatedModel(BaseModel):
         except ValidationError as exc:
             err = exc.errors()[0]
             loc = ".".join(str(p) for p in err["loc"]) + ": " if err["loc"] else ""
-            raise UserInputError(f"invalid {type(self).__name__}: {loc}{err['msg']} (got {err.get('input')!r})") from None
+            value = err.get("input")
+            # a scalar is quoted; a whole configuration (a model-level check) is not printed
+            got = f" (got {value!r})" if isinstance(value, (str, int, float, bool, type(None))) else ""
+            raise UserInputError(f"invalid {type(self).__name__}: {loc}{err['msg']}{got}") from None

@@ -7,6 +7,11 @@ model is fitted on the calibration samples. The remaining cycles are evaluated, 
 gain, with the same :class:`~ewrehab.fusion.chain.IntentionChain` the robot runs. The force-only
 detector is the same intention detector on the measured force (identical to gain 1).
 A further run with the gain applied per sample (the "naive" design) shows what that loses.
+
+Each run streams the chain over the recording in blocks and keeps its per-sample output only up
+to the end of the report's figure window (the first ``FIGURE_CYCLES`` evaluated cycles), so the
+runs' memory does not grow with ``cycles``; the subject's recording itself is held whole, which
+is what ``MAX_CYCLES`` bounds.
 """
 
 from __future__ import annotations
@@ -35,13 +40,15 @@ PAPER_TABLE1 = [
 ]
 PAPER_LEAD_MS = 102.5
 BLOCK_SAMPLES = 2000
+FIGURE_CYCLES = 10  # evaluated cycles whose per-sample chain output is kept for the figures
+MAX_CYCLES = 1000  # the simulated recording is held in memory: about 0.2 kB per sample
 
 
 class FusionExperimentConfig(ValidatedModel):
     """What to run; the chain's defaults are the paper's where it gives them."""
 
     seed: int = 0
-    cycles: int = Field(30, ge=2, le=10000)
+    cycles: int = Field(30, ge=2, le=MAX_CYCLES)
     calibration_cycles: int = Field(10, ge=1)
     gains: tuple[float, ...] = (0.3, 0.4, 0.5, 0.6, 1.0)
     naive_gain: float | None = Field(0.4, description="gain of the per-sample ablation; None skips it")
@@ -57,7 +64,8 @@ class FusionExperimentConfig(ValidatedModel):
 
 @dataclass
 class GainRun:
-    """One gain's chain output and indicators on the evaluation cycles."""
+    """One gain's indicators on the evaluation cycles; ``output`` is its chain output from the
+    start up to the end of the figure window (the first ``FIGURE_CYCLES`` evaluated cycles)."""
 
     gain: float
     period_ms: float
@@ -121,28 +129,35 @@ def run_fusion_experiment(config: FusionExperimentConfig = FusionExperimentConfi
     rms = cc.emg_rms(rec.emg)
     model = QuadraticForceModel("biceps", direction=1).fit(rms[cal, 0], measured[cal])
 
-    def run_chain(chain_cfg: ChainConfig) -> tuple[ChainOutput, IntentionChain]:
-        """The robot's chain over the whole recording, block by block."""
+    shown = [c for c in rec.cycles if c[0] >= eval_start][:FIGURE_CYCLES]
+    keep_n = int(np.searchsorted(rec.t, shown[-1][1] + 0.5)) if shown else len(rec.t)
+
+    def run_chain(chain_cfg: ChainConfig) -> tuple[ChainOutput, IntentionChain, np.ndarray]:
+        """The robot's chain over the whole recording, block by block; returns the output up to
+        ``keep_n`` samples, the chain (its events) and the whole measured force (N)."""
         chain = IntentionChain(chain_cfg, [FusedChannel("elbow", [(0, model)])], geometry=rec.geometry)
         chain.fit_rest(rec.emg[rest], rec.force_sensor[rest], rec.q[rest])
         parts = []
+        f_meas = np.empty(len(rec.t))
         for i in range(0, len(rec.t), BLOCK_SAMPLES):
             sl = slice(i, i + BLOCK_SAMPLES)
-            parts.append(chain.process_block(rec.emg[sl], f_sensor=rec.force_sensor[sl], q=rec.q[sl]))
+            part = chain.process_block(rec.emg[sl], f_sensor=rec.force_sensor[sl], q=rec.q[sl])
+            f_meas[sl] = part.f_measured[:, 0]
+            if i < keep_n:
+                parts.append(part)
             if progress is not None:
                 progress(len(rec.t[sl]))
-        return ChainOutput.concat(parts), chain
+        return ChainOutput.concat(parts), chain, f_meas
 
     t_end = float(rec.t[-1])
-    base, base_chain = run_chain(cc.model_copy(update={"gain": 1.0}))
-    f_meas = base.f_measured[:, 0]
+    _, base_chain, f_meas = run_chain(cc.model_copy(update={"gain": 1.0}))
     force_only_all = segments_from_events(detect_intention(f_meas, fs, threshold=cc.threshold_n,
                                                            hysteresis=cc.hysteresis_n,
                                                            min_duration_ms=cc.min_duration_ms)[1], t_end)
     force_only = _evaluation(force_only_all, eval_start)
 
     def gain_run(gain: float, period_ms: float) -> GainRun:
-        out, chain = run_chain(cc.model_copy(update={"gain": gain, "fusion_period_ms": period_ms}))
+        out, chain, _ = run_chain(cc.model_copy(update={"gain": gain, "fusion_period_ms": period_ms}))
         segs = _evaluation(segments_from_events(out.events[0], t_end), eval_start)
         return GainRun(gain, period_ms, out, segs, evaluate_fusion(rec.t, f_meas, segs, force_only))
 

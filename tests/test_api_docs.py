@@ -99,3 +99,14 @@ def test_fusion_and_reproduce_have_their_own_report_folders():
     assert len(set(defaults.values())) == 4
     assert all(not Path(a).is_relative_to(Path(b)) and not Path(b).is_relative_to(Path(a))
                for a in defaults.values() for b in defaults.values() if a != b)
+
+
+def test_fusion_rejects_an_absurd_rms_window():
+    r = runner.invoke(app, ["fusion", "--rms-window-ms", "1e12", "--out", "unused"])
+    assert r.exit_code == 2 and "--rms-window-ms 1e+12" in r.stderr
+
+
+def test_fusion_cycles_are_bounded():
+    """`fusion --cycles 10000` grew to 7.7 GB: the simulated recording is held whole, so cycles are capped."""
+    r = runner.invoke(app, ["fusion", "--cycles", "10000", "--out", "unused"])
+    assert r.exit_code == 2 and "cycles" in r.stderr and "1000" in r.stderr

@@ -206,12 +206,14 @@ def test_truncated_xdf_is_reported_and_pyxdf_stays_quiet(rec, tmp_path):
     code = ("import sys, json; from ewrehab.cli import main; sys.argv = ['ewrehab', 'calibrate', sys.argv[1], '--emg', "
             "'biceps', '--force', 'force', '--out', sys.argv[2], '--json']; main()")
     r = subprocess.run([sys.executable, "-c", code, str(cut), str(tmp_path / "m.json")], capture_output=True, text=True)
-    if r.returncode == 0:
-        notes = json.loads(r.stdout)["notes"]
-        assert any("truncated" in n and "lost" in n for n in notes), notes
-        assert r.stderr == ""  # nothing from pyxdf's logger
-    else:
-        assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and r.stderr.startswith("error:")
+    assert r.returncode == 0, r.stderr
+    notes = json.loads(r.stdout)["notes"]
+    assert any("truncated: stream sEMG ends without its footer after" in n and "lost" in n for n in notes), notes
+    assert r.stderr == ""  # nothing from pyxdf's logger
+    garbage = tmp_path / "garbage.xdf"
+    garbage.write_bytes(b"XDF:" + bytes(range(256)) * 4)
+    r = subprocess.run([sys.executable, "-c", code, str(garbage), str(tmp_path / "m2.json")], capture_output=True, text=True)
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and r.stderr.startswith("error:"), r.stderr
 
 
 # ---------------------------------------------------------------- options

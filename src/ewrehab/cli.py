@@ -79,6 +79,9 @@ def fusion(
     from .fusion.chain import ChainConfig
     from .report import write_report
 
+    from .offline import check_ms
+
+    check_ms("--rms-window-ms", rms_window_ms)
     cfg = FusionExperimentConfig(seed=seed, cycles=cycles,
                                  chain=ChainConfig(min_duration_ms=20.0, rms_window_ms=rms_window_ms,
                                                    threshold_n=threshold))

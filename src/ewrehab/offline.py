@@ -56,7 +56,7 @@ def _chain_config(**kw) -> ChainConfig:
         raise UserInputError(f"{_FLAGS.get(name, name)} {kw[name]:g}: {m.group(2).lower()}") from None
 
 
-def _check_ms(flag: str, value: float, duration_s: float, fraction: float = 1.0, allow_zero: bool = False) -> None:
+def check_ms(flag: str, value: float, duration_s: float = math.inf, fraction: float = 1.0, allow_zero: bool = False) -> None:
     """A time option in ms: finite, positive (or zero), at most MAX_WINDOW_MS and ``fraction`` of the recording."""
     if not (math.isfinite(value) and (value > 0 or (allow_zero and value == 0))):
         raise UserInputError(f"{flag} {value:g} must be a {'non-negative' if allow_zero else 'positive'} number of ms")
@@ -197,12 +197,11 @@ def calibrate(recording: str | Path, emg: str | list[str], force: str | list[str
     dirs = [1] * len(emg) if direction is None else [direction] * len(emg) if isinstance(direction, int) else list(direction)
     if len(dirs) != len(emg) or any(d not in (1, -1) for d in dirs):
         raise UserInputError(f"--direction takes +1 or -1 once per --emg (got {dirs})")
-    if not (math.isfinite(rms_window_ms) and 0 < rms_window_ms <= MAX_WINDOW_MS):
-        _check_ms("--rms-window-ms", rms_window_ms, math.inf)
+    check_ms("--rms-window-ms", rms_window_ms)  # before reading: a huge window would exhaust memory
     uniq = list(dict.fromkeys(forces))
     reader = open_recording(recording, emg, uniq, fs_hz=fs_hz, time_col=time_col, no_time=no_time,
                             emg_unit=emg_unit, force_unit=force_unit, extras=False)
-    _check_ms("--rms-window-ms", rms_window_ms, reader.duration_s, 0.5)
+    check_ms("--rms-window-ms", rms_window_ms, reader.duration_s, 0.5)
     rec = reader.read()
     notes = rec.notes
     notch = _mains_notch(notch_hz, rec.emg, rec.fs_hz, notes)
@@ -327,9 +326,9 @@ def fuse(recording: str | Path, models: Calibration | str | Path, out: str | Pat
     reader = open_recording(recording, emg_cols, force_cols, fs_hz=fs_hz, time_col=time_col, no_time=no_time,
                             emg_unit=emg_unit, force_unit=force_unit, extras=False)
     dur = reader.duration_s
-    _check_ms("--min-duration-ms", min_duration_ms, dur, allow_zero=True)
-    _check_ms("--fusion-period-ms", fusion_period_ms, dur)
-    _check_ms("--rms-window-ms (from the model file)", cal.rms_window_ms, dur, 0.5)
+    check_ms("--min-duration-ms", min_duration_ms, dur, allow_zero=True)
+    check_ms("--fusion-period-ms", fusion_period_ms, dur)
+    check_ms("--rms-window-ms (from the model file)", cal.rms_window_ms, dur, 0.5)
     if not (math.isfinite(threshold_n) and threshold_n > 0):
         raise UserInputError(f"--threshold-n {threshold_n:g} must be a positive force in N")
     if not (math.isfinite(hysteresis_n) and 0 <= hysteresis_n < threshold_n):

@@ -971,23 +971,11 @@ def _reference_rate(ref: _Block, grid: _GridFit | None, fs_hz: float | None, not
     return _snap(ref.declared_fs if ref.declared_fs is not None else measured)
 
 
-def load_recording(
-    path: str | Path,
-    emg: list[str],
-    force: str | None = None,
-    fs_hz: float | None = None,
-    time_col: str | None = None,
-    emg_unit: str | None = None,
-    force_unit: str | None = None,
-    min_duration_s: float = 0.0,
-    max_nan_run: int = 3,
-    no_time: bool = False,
-) -> Recording:
-    """Load sEMG columns ``emg`` (and the ``force`` column) of a recording into memory; the
-    arguments are :func:`open_recording`'s."""
-    return open_recording(path, emg, force, fs_hz=fs_hz, time_col=time_col, emg_unit=emg_unit,
-                          force_unit=force_unit, min_duration_s=min_duration_s, max_nan_run=max_nan_run,
-                          no_time=no_time).read()
+def load_recording(path: str | Path, emg: list[str], force: str | list[str] | None = None, **options) -> Recording:
+    """Load sEMG columns ``emg`` (and the ``force`` column) of a recording into memory; ``options``
+    are :func:`open_recording`'s (``fs_hz``, ``time_col``, ``no_time``, ``emg_unit``, ``force_unit``,
+    ``min_duration_s``, ``max_nan_run``, ``extras``)."""
+    return open_recording(path, emg, force, **options).read()
 
 
 def save_recording(rec: Recording, path: str | Path) -> None:

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import re
-import subprocess
+import runpy
 import sys
 from pathlib import Path
 
@@ -38,21 +38,30 @@ def test_python_api_doc_runs(tmp_path, monkeypatch):
     assert scope["res"].channels[0].indicators.cycles == 12
 
 
-def _run(args: list[str], cwd: Path) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, *args], cwd=cwd, capture_output=True, text=True, timeout=600)
+def _run(script: str, args: list[str], monkeypatch, capsys) -> tuple[int, str, str]:
+    """Run an examples/ script in this process (no interpreter start-up), as ``python script args``."""
+    monkeypatch.setattr(sys, "argv", [script, *args])
+    code = 0
+    try:
+        runpy.run_path(str(ROOT / "examples" / script), run_name="__main__")
+    except SystemExit as e:
+        code = 1 if isinstance(e.code, str) else (e.code or 0)
+        if isinstance(e.code, str):
+            print(e.code, file=sys.stderr)
+    out, err = capsys.readouterr()
+    return code, out, err
 
 
-def test_examples_run(tmp_path):
-    ex = ROOT / "examples"
-    r = _run([str(ex / "calibrate_and_fuse.py")], tmp_path)
-    assert r.returncode == 0, r.stderr
-    assert re.search(r"elbow: 12 cycles, lead -?\d+\.\d ms", r.stdout.replace("force_n", "elbow")) or "12 cycles" in r.stdout
-    r = _run([str(ex / "inspect_recording.py"), "demo.csv", "--emg", "biceps_v", "--force", "force_n"], tmp_path)
-    assert r.returncode == 0 and "at 1000 Hz" in r.stdout, r.stderr
-    r = _run([str(ex / "robot_loop.py"), "demo.csv", "model.json"], tmp_path)
-    assert r.returncode == 0 and "intent +1" in r.stdout, r.stderr
-    r = _run([str(ex / "inspect_recording.py"), "missing.csv", "--emg", "x"], tmp_path)
-    assert r.returncode == 1 and r.stderr.strip().startswith("error: no such recording file")
+def test_examples_run(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    code, out, err = _run("calibrate_and_fuse.py", [], monkeypatch, capsys)
+    assert code == 0 and re.search(r"12 cycles, lead -?\d+\.\d ms", out), err
+    code, out, err = _run("inspect_recording.py", ["demo.csv", "--emg", "biceps_v", "--force", "force_n"], monkeypatch, capsys)
+    assert code == 0 and "at 1000 Hz" in out, err
+    code, out, err = _run("robot_loop.py", ["demo.csv", "model.json"], monkeypatch, capsys)
+    assert code == 0 and "intent +1" in out, err
+    code, out, err = _run("inspect_recording.py", ["missing.csv", "--emg", "x"], monkeypatch, capsys)
+    assert code == 1 and err.strip().startswith("error: no such recording file")
 
 
 # ---------------------------------------------------------------- CLI conventions

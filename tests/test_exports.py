@@ -98,18 +98,19 @@ def test_time_col_flag_and_no_time_with_fs(frame, tmp_path):
 
 
 def test_row_wider_than_64_kib(frame, tmp_path):
-    """A 64-channel amplifier export with long names: every row is wider than 64 KiB."""
+    """A 64-channel amplifier export with long names and many auxiliary columns: every row is
+    wider than 64 KiB."""
     p = tmp_path / "wide.csv"
     sub = frame.iloc[:1000]
-    cols = {"time_s": sub.time_s.to_numpy(), "biceps_v": sub.biceps_v.to_numpy(), "force_n": sub.force_n.to_numpy()}
-    rng = np.random.default_rng(1)
-    for j in range(4000):
-        cols[f"aux_channel_with_a_long_name_{j:04d}_v"] = rng.normal(size=len(sub))
-    pd.DataFrame(cols).to_csv(p, index=False, float_format="%.12e")
-    assert len(p.read_text().splitlines()[1]) > 65536
+    aux = np.random.default_rng(1).normal(size=4000)
+    head = ",".join(["time_s", "biceps_v", "force_n"] + [f"aux_channel_with_a_long_name_{j:04d}_v" for j in range(4000)])
+    tail = "," + ",".join(f"{v:.12e}" for v in aux)
+    rows = [f"{t!r},{e!r},{f!r}{tail}" for t, e, f in sub.itertuples(index=False)]
+    p.write_text(head + "\n" + "\n".join(rows) + "\n")
+    assert len(rows[0]) > 65536
     rec = load_recording(p, ["biceps"], "force")
-    np.testing.assert_allclose(rec.emg[:, 0], sub.biceps_v, rtol=1e-11)
-    assert len(rec.extra) == 4000
+    np.testing.assert_array_equal(rec.emg[:, 0], sub.biceps_v)
+    assert len(rec.extra) == 4000 and rec.extra["aux_channel_with_a_long_name_0007_v"][5] == float(f"{aux[7]:.12e}")
 
 
 def test_c3d_analog_channels(frame, tmp_path):

@@ -123,7 +123,7 @@ def test_ctrl_c_during_fuse_writes_nothing(rec, tmp_path):
     """SIGINT while fuse runs over a long file: one line, exit 130, no fused.csv, no temporaries."""
     d, frame = rec
     big = tmp_path / "long.csv"
-    reps = 60  # 20 minutes
+    reps = 15  # 5 minutes
     with open(big, "w") as fh:
         fh.write("time_s,biceps_v,force_n\n")
         n = len(frame)
@@ -198,22 +198,21 @@ def _xdf(tmp_path, frame) -> Path:
     return p
 
 
-def test_truncated_xdf_is_reported_and_pyxdf_stays_quiet(rec, tmp_path):
+def test_truncated_xdf_is_reported_and_pyxdf_stays_quiet(rec, tmp_path, capfd):
     _, frame = rec
     p = _xdf(tmp_path, frame)
     cut = tmp_path / "cut.xdf"
     cut.write_bytes(p.read_bytes()[: int(p.stat().st_size * 0.7)])
-    code = ("import sys, json; from ewrehab.cli import main; sys.argv = ['ewrehab', 'calibrate', sys.argv[1], '--emg', "
-            "'biceps', '--force', 'force', '--out', sys.argv[2], '--json']; main()")
-    r = subprocess.run([sys.executable, "-c", code, str(cut), str(tmp_path / "m.json")], capture_output=True, text=True)
-    assert r.returncode == 0, r.stderr
+    r = runner.invoke(app, ["calibrate", str(cut), "--emg", "biceps", "--force", "force", "--out",
+                            str(tmp_path / "m.json"), "--json"])
+    assert r.exit_code == 0, r.output
     notes = json.loads(r.stdout)["notes"]
     assert any("truncated: stream sEMG ends without its footer after" in n and "lost" in n for n in notes), notes
-    assert r.stderr == ""  # nothing from pyxdf's logger
     garbage = tmp_path / "garbage.xdf"
     garbage.write_bytes(b"XDF:" + bytes(range(256)) * 4)
-    r = subprocess.run([sys.executable, "-c", code, str(garbage), str(tmp_path / "m2.json")], capture_output=True, text=True)
-    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and r.stderr.startswith("error:"), r.stderr
+    r = runner.invoke(app, ["calibrate", str(garbage), "--emg", "biceps", "--force", "force", "--out", str(tmp_path / "m2.json")])
+    one_line_exit_2(r)
+    assert capfd.readouterr().err == ""  # nothing from pyxdf's own logger reached the terminal
 
 
 # ---------------------------------------------------------------- options

@@ -223,9 +223,10 @@ def _is_number(field: str, decimal: str = ".") -> bool:
 
 
 def _is_number_row(line: str, delim: str | None, nf: int, decimal: str) -> bool:
-    """A data row: ``nf`` fields, mostly numbers (a text column such as a phase label may remain)."""
+    """A data row: ``nf`` fields, mostly numbers (a text column such as a phase label may remain);
+    the first 32 filled fields decide, so that very wide rows are judged quickly."""
     fields = _fields(line, delim)
-    filled = [f for f in fields if f]
+    filled = [f for f in fields if f][:32]
     return len(fields) == nf and (not filled or 2 * sum(_is_number(f, decimal) for f in filled) > len(filled))
 
 

@@ -35,7 +35,7 @@ from .sensing.emg_force import QuadraticForceModel
 from .sensing.mains import MainsEstimate, detect_mains
 
 DEFAULT_NOTCH_HZ = 50.0
-BLOCK_SAMPLES = 1 << 14  # samples per block in fuse: about 0.1 s of work, so Ctrl-C stops it at once
+BLOCK_SAMPLES = 1 << 13  # samples per block in fuse: a fraction of a second of work, so Ctrl-C stops it at once
 MAX_WINDOW_MS = 10_000.0  # no sEMG envelope or intention window is longer; larger values are typos
 NOISE_SD_FACTOR = 3.0  # a threshold below this many SDs of the force noise meets noise crossings
 

@@ -309,8 +309,21 @@ def _text_reader(path: Path, lay: _Layout) -> ColumnReader:
             for df in reader:
                 yield [df[j].to_numpy() for j in columns]
         except (ValueError, pd.errors.ParserError) as e:
+            if _interrupted(e):  # Ctrl-C inside pandas' C reader comes out as a ParserError
+                raise KeyboardInterrupt from None
             raise UserInputError(f"cannot parse {path.name}: {_one_line(e)}") from None
     return read
+
+
+def _interrupted(e: BaseException | None) -> bool:
+    """Whether ``e`` or an exception it came from is a KeyboardInterrupt."""
+    seen = set()
+    while e is not None and id(e) not in seen:
+        if isinstance(e, KeyboardInterrupt):
+            return True
+        seen.add(id(e))
+        e = e.__cause__ or e.__context__
+    return False
 
 
 def _table_block(path: Path, names: list[str], read: ColumnReader, declared: float | None) -> _Block:

@@ -175,3 +175,11 @@ def test_real_uci_mains_detection_is_reported():
     est = detect_mains(rec.emg, rec.fs_hz)
     assert set(est.ratio) == {50.0, 60.0} and all(np.isfinite(v) for v in est.ratio.values())
     assert "mains" in est.describe()
+
+
+def test_corrupt_c3d_is_one_line(tmp_path):
+    pytest.importorskip("ezc3d")
+    p = tmp_path / "bad.c3d"
+    p.write_bytes(b"\x02P" + bytes(500))
+    r = runner.invoke(app, ["calibrate", str(p), "--emg", "a", "--force", "b", "--out", str(tmp_path / "m.json")])
+    assert r.exit_code == 2 and len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.output

@@ -47,6 +47,7 @@ import pandas as pd
 
 from ..errors import UserInputError
 from .atomic import atomic_path
+from .c3d import read_c3d_analogs
 from .xdf_write import XdfStream, write_xdf
 
 MIN_FS_HZ = 500.0
@@ -468,23 +469,9 @@ def _read_xdf(path: Path, notes: list[str]) -> list[_Block]:
 
 
 def _c3d_block(path: Path) -> _Block:
-    """The analog channels of a C3D file (ezc3d applies the file's scales and offsets)."""
-    import ezc3d
-
-    try:
-        c = ezc3d.c3d(str(path))
-    except Exception as e:  # ezc3d raises RuntimeError and others for a bad file
-        raise UserInputError(f"cannot read C3D file {path.name}: {_one_line(e)}") from None
-    par = c["parameters"]["ANALOG"]
-    labels = [str(s).strip() for s in par["LABELS"]["value"]]
-    units = [str(s).strip() for s in par["UNITS"]["value"]] if "UNITS" in par else []
-    x = np.asarray(c["data"]["analogs"], dtype=np.float64)[0]
-    if not labels or x.size == 0:
-        raise UserInputError(f"{path.name} has no analog channels")
-    names = [lab + (f" ({units[j]})" if j < len(units) and units[j] else "") for j, lab in enumerate(labels)]
-    rate = float(np.asarray(par["RATE"]["value"]).ravel()[0])
-    return _Block(name=path.name, kind="", names=names, read=_memory_reader([x[j] for j in range(x.shape[0])]),
-                  declared_fs=rate if rate > 0 else None)
+    """The analog channels of a C3D file."""
+    a = read_c3d_analogs(path)
+    return _Block(name=path.name, kind="", names=a.names, read=_memory_reader(list(a.data)), declared_fs=a.rate_hz)
 
 
 # ---------------------------------------------------------------- checks

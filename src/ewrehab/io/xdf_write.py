@@ -15,6 +15,8 @@ from xml.sax.saxutils import escape
 
 import numpy as np
 
+from .atomic import atomic_path
+
 _FORMATS = {
     "float32": "<f4",
     "double64": "<f8",
@@ -151,4 +153,5 @@ def write_xdf(path: str | Path, streams: list[XdfStream], chunk_samples: int = 1
             + "</info>"
         )
         out.append(_chunk(6, sid_bytes[sid] + footer.encode("utf-8")))
-    Path(path).write_bytes(b"".join(out))
+    with atomic_path(path) as tmp:
+        tmp.write_bytes(b"".join(out))

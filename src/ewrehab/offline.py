@@ -32,7 +32,7 @@ from .fusion.intention import IntentionDetector
 from .io.atomic import atomic_paths, refuse_overwrite, write_json
 from .io.recordings import _split_unit, open_recording
 from .sensing.emg_force import QuadraticForceModel
-from .sensing.mains import MainsEstimate, detect_mains
+from .sensing.mains import detect_mains
 
 DEFAULT_NOTCH_HZ = 50.0
 BLOCK_SAMPLES = 1 << 13  # samples per block in fuse: a fraction of a second of work, so Ctrl-C stops it at once

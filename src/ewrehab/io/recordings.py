@@ -88,9 +88,6 @@ _RATE_LINE = re.compile(r"sampl(?:e|ing)[\s_-]*(?:rate|frequency)[^:=\d]*[:=]+\s
 _COMMENT = ("#", "%")
 _HEAD_LINES = 2000  # lines sniffed for the layout (rows of any width)
 
-FLAGS = {"emg_unit": "--emg-unit", "force_unit": "--force-unit", "fs_hz": "--fs-hz", "time_col": "--time-col",
-         "no_time": "--no-time"}
-
 
 @dataclass
 class Recording:
@@ -359,11 +356,7 @@ def _choose_time(block: _Block, time_col: str | None, no_time: bool, first_emg: 
     unit = (_split_unit(block.names[block.time_idx])[1] or "s").lower()
     if unit not in _TIME_UNITS:
         raise UserInputError(f"unknown time unit {unit!r} in column '{block.names[block.time_idx]}' (use {_TIME_SHOWN})")
-    block.name = f"{path_name(block)} (time column '{block.names[block.time_idx]}')"
-
-
-def path_name(block: _Block) -> str:
-    return block.name.split(" (time column")[0]
+    block.name = f"{block.name} (time column '{block.names[block.time_idx]}')"
 
 
 def _time_scale(block: _Block) -> float:

@@ -122,25 +122,20 @@ def test_model_json_is_never_non_finite(tmp_path):
 def test_ctrl_c_during_fuse_writes_nothing(rec, tmp_path):
     """SIGINT while fuse runs over a long file: one line, exit 130, no fused.csv, no temporaries."""
     d, frame = rec
-    big = tmp_path / "long.csv"
-    reps = 15  # 5 minutes
+    big = tmp_path / "long.csv"  # 100 x the recording without a time column (--fs-hz): 33 minutes
+    body = frame[["biceps_v", "force_n"]].to_csv(index=False, header=False)
     with open(big, "w") as fh:
-        fh.write("time_s,biceps_v,force_n\n")
-        n = len(frame)
-        vals = frame[["biceps_v", "force_n"]].to_numpy()
-        for k in range(reps):
-            t = (k * n + np.arange(n)) / 1000.0
-            np.savetxt(fh, np.column_stack([t, vals]), delimiter=",", fmt=["%.4f", "%.6g", "%.6g"])
+        fh.write("biceps_v,force_n\n" + body * 100)
     exe = Path(sys.executable).parent / "ewrehab"
     out = tmp_path / "out" / "fused.csv"
     out.parent.mkdir()
-    p = subprocess.Popen([str(exe), "fuse", str(big), "--model", str(d / "model.json"), "--out", str(out)],
+    p = subprocess.Popen([str(exe), "fuse", str(big), "--model", str(d / "model.json"), "--fs-hz", "1000", "--out", str(out)],
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.time() + 120
     while not list(out.parent.iterdir()) and time.time() < deadline and p.poll() is None:
         time.sleep(0.05)  # wait until it is writing its temporary file
     assert p.poll() is None, "fuse ended before it could be interrupted"
-    time.sleep(0.5)
+    time.sleep(0.2)
     p.send_signal(signal.SIGINT)
     _, stderr = p.communicate(timeout=60)
     assert p.returncode == 130

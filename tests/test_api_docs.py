@@ -119,3 +119,13 @@ def test_fusion_cycles_are_bounded():
     """`fusion --cycles 10000` grew to 7.7 GB: the simulated recording is held whole, so cycles are capped."""
     r = runner.invoke(app, ["fusion", "--cycles", "10000", "--out", "unused"])
     assert r.exit_code == 2 and "cycles" in r.stderr and "1000" in r.stderr
+
+
+def test_fusion_runs_keep_only_the_figure_window_but_count_every_cycle(monkeypatch):
+    from ewrehab.experiments import fusion as fx
+
+    monkeypatch.setattr(fx, "FIGURE_CYCLES", 1)
+    res = fx.run_fusion_experiment(fx.FusionExperimentConfig(seed=1, cycles=14, gains=(0.4,), naive_gain=None))
+    row = res.table1()[0]
+    assert row["cycles"] == 4 and row["false_onsets"] == 0  # every evaluated cycle, not only the kept window
+    assert len(res.runs[0].output.fused) < len(res.recording.t) / 2

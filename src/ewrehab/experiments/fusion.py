@@ -158,7 +158,7 @@ def run_fusion_experiment(config: FusionExperimentConfig = FusionExperimentConfi
 
     def gain_run(gain: float, period_ms: float) -> GainRun:
         out, chain, _ = run_chain(cc.model_copy(update={"gain": gain, "fusion_period_ms": period_ms}))
-        segs = _evaluation(segments_from_events(out.events[0], t_end), eval_start)
+        segs = _evaluation(segments_from_events(chain.events[0], t_end), eval_start)  # all, not just the kept window
         return GainRun(gain, period_ms, out, segs, evaluate_fusion(rec.t, f_meas, segs, force_only))
 
     runs = [gain_run(g, cc.fusion_period_ms) for g in config.gains]

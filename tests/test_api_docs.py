@@ -128,4 +128,4 @@ def test_fusion_runs_keep_only_the_figure_window_but_count_every_cycle(monkeypat
     res = fx.run_fusion_experiment(fx.FusionExperimentConfig(seed=1, cycles=14, gains=(0.4,), naive_gain=None))
     row = res.table1()[0]
     assert row["cycles"] == 4 and row["false_onsets"] == 0  # every evaluated cycle, not only the kept window
-    assert len(res.runs[0].output.fused) < len(res.recording.t) / 2
+    assert len(res.runs[0].output.fused) < len(res.recording.t)  # kept up to the window (whole 2000-sample blocks)

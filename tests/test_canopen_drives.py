@@ -2,7 +2,6 @@
 speak CANopen on a python-can virtual bus in this process (SDO, NMT, heartbeat, EMCY, PDO, SYNC)."""
 
 import math
-import time
 
 import canopen
 import numpy as np

@@ -8,7 +8,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-import pytest
 
 from ewrehab.hardware.sim import SimFault
 from ewrehab.runtime.state import State
@@ -66,7 +65,7 @@ def test_dropped_samples_hold_the_last_one_and_warn(tmp_path):
 
 def test_stale_stream_trips_the_watchdog(tmp_path):
     r, data, _ = run_short(tmp_path, [SimFault("force_stale", T_FAULT, 1.0)])
-    f = assert_safe_stop(r, data, "stale force", t_fault=T_FAULT + 0.020)
+    assert_safe_stop(r, data, "stale force", t_fault=T_FAULT + 0.020)
     force_t = data.streams["force"]["t_s"]
     assert force_t.max() < T_FAULT  # no sample after the stall was invented
 

@@ -1,6 +1,5 @@
 """The runtime's pieces on their own: configuration, supervisor, clock, state machine, snapshot, CLI."""
 import math
-import os
 import re
 import subprocess
 import sys

@@ -130,7 +130,7 @@ def test_data_dir_order(tmp_path, monkeypatch):
 
 
 def test_session_ids():
-    a, b = new_session_id(T0), new_session_id(T0)
+    a = new_session_id(T0)
     assert a.startswith("20261215T030012Z-") and check_session_id(a) == a
     assert len({new_session_id(T0) for _ in range(50)}) > 40  # random suffix
     with pytest.raises(UserInputError):

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import json
-import os
 import time
 from pathlib import Path
 from typing import Annotated, Optional
@@ -11,15 +9,9 @@ from typing import Annotated, Optional
 import typer
 from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
-from .cli import _clean, _print_json, app, err, out, user_errors
+from .cli import _JSON_HELP, _print_json, app, err, out, user_errors
 from .errors import UserInputError
-
-
-def _write(path: Path, text: str) -> None:
-    """Write to a temporary name in the same folder, then rename: never a half-written file."""
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(text)
-    tmp.replace(path)
+from .io.atomic import write_json, write_text
 
 
 @app.command()
@@ -28,7 +20,7 @@ def sweep(
     quick: Annotated[bool, typer.Option(help="a few designs on one short virtual subject (seconds)")] = False,
     data: Annotated[Optional[Path], typer.Option(help="folder of the real recordings (uci_lower_limb/, pyomeca/)")] = None,
     out_dir: Annotated[Path, typer.Option("--out", help="folder for sweep.json and sweep.md")] = Path("report/sweep"),
-    as_json: Annotated[bool, typer.Option("--json", help="print one JSON object")] = False,
+    as_json: Annotated[bool, typer.Option("--json", help=_JSON_HELP)] = False,
 ) -> None:
     """Sweep envelope, RMS window, fusion period and gain on the virtual subject and real recordings;
     choose the design by the stated criterion."""
@@ -46,9 +38,8 @@ def sweep(
     runtime = time.perf_counter() - t0
     out_dir.mkdir(parents=True, exist_ok=True)
     summary = res.to_json() | {"runtime_s": runtime}
-    _write(out_dir / "sweep.json", json.dumps(_clean(summary), indent=1) + "\n")
-    table = markdown_table(res)
-    _write(out_dir / "sweep.md", f"Criterion: {CRITERION}.\n\n{table}")
+    write_json(out_dir / "sweep.json", summary, nan_as_null=True)
+    write_text(out_dir / "sweep.md", f"Criterion: {CRITERION}.\n\n{markdown_table(res)}")
     if as_json:
         _print_json(summary | {"out": str(out_dir)})
         return

@@ -186,7 +186,7 @@ def _virtual(cfg: SweepConfig, grid: list[Design], scores: dict, tick: Callable[
                     tick()
                 continue
             for d in members:
-                out, _ = run_elbow_chain(rec, model, d.chain(cfg.base), rest)
+                out, _, _ = run_elbow_chain(rec, model, d.chain(cfg.base), rest)
                 if reference is None:
                     reference = [s for s in force_only_segments(out.f_measured[:, 0], rec.fs_hz, cfg.base, t_end)
                                  if s.start_s >= t0]

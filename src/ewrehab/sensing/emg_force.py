@@ -233,12 +233,10 @@ class QuadraticForceModel:
         """Write the model as JSON, with ``extra`` entries (e.g. how the RMS was computed) beside
         it; returns what was written. Refuses anything that is not finite, valid JSON.
         :meth:`load` gives the extras back as ``extra_``."""
+        from ..io.atomic import write_json  # strict JSON, written to a temporary name and renamed
+
         d = self.to_dict() | (extra or {})
-        try:
-            text = json.dumps(d, indent=2, allow_nan=False)
-        except ValueError:
-            raise UserInputError("refusing to write a force model with non-finite values") from None
-        Path(path).write_text(text + "\n")
+        write_json(path, d)
         return d
 
     @classmethod

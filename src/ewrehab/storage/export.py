@@ -18,7 +18,6 @@ import numpy as np
 import pandas as pd
 
 from ..errors import UserInputError
-from ..io.recordings import Recording, load_recording
 from ..io.xdf_write import XdfStream, write_xdf
 from .index import SessionIndex, locate_session
 from .paths import data_dir, index_path, is_session_id
@@ -160,26 +159,22 @@ def is_session_ref(path: Path) -> bool:
     return path.is_dir() or (not path.exists() and is_session_id(str(path)))
 
 
-def load_recording_or_session(path: Path, emg: list[str], force: str | None = None, **kw) -> Recording:
-    """:func:`~ewrehab.io.recordings.load_recording` for a file; for a recorded session (its
-    folder, or its id in the data folder) the same Recording, through the same checks: the
-    streams holding the asked columns go to a temporary XDF file that ``load_recording`` reads
-    (the sEMG stream sets the time grid; the force is interpolated onto it)."""
-    if not is_session_ref(path):
-        return load_recording(path, emg, force, **kw)
+@contextmanager
+def session_as_xdf(path: Path, emg: list[str], force: list[str]) -> Iterator[tuple[Path, list[str], list[str], list[str]]]:
+    """A recorded session (its folder, or its id in the data folder) as a temporary XDF file of
+    the streams holding the asked columns, so that the recording readers apply their usual
+    checks to it (the sEMG stream sets the time grid; the force is interpolated onto it).
+    Yields (the file, the sEMG and force columns as ``stream/column``, notes)."""
     root = data_dir()
     folder = locate_session(str(path), root, SessionIndex(index_path(root)) if index_path(root).is_file() else None)
     data = read_session(folder)
     specs = _specs(data)
-    emg = [emg] if isinstance(emg, str) else list(emg)
     emg_cols = [_find_column(specs, e, "emg") for e in emg]
-    force_col = _find_column(specs, force, "force") if force is not None else None
-    used = list(dict.fromkeys(c.split("/")[0] for c in [*emg_cols, *([force_col] if force_col else [])]))
+    force_cols = [_find_column(specs, f, "force") for f in force]
+    used = list(dict.fromkeys(c.split("/")[0] for c in [*emg_cols, *force_cols]))
+    notes = [] if data.complete else [
+        f"session {folder.name} did not close cleanly (or is running): read up to its last flushed block"]
     with tempfile.TemporaryDirectory() as tmp:
         xdf = Path(tmp) / f"{folder.name}.xdf"
         write_xdf(xdf, xdf_streams(data, used, events=False))
-        rec = load_recording(xdf, emg_cols, force_col, **kw)
-    rec.source = str(folder)
-    if not data.complete:
-        rec.notes.append(f"session {folder.name} did not close cleanly (or is running): read up to its last flushed block")
-    return rec
+        yield xdf, emg_cols, force_cols, notes

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 from scipy.interpolate import RegularGridInterpolator
 
-from ewrehab.control.controllers import DESMC, PD, DESMCParams, PDParams
+from ewrehab.control.controllers import DESMC, DESMCBL, PD, DESMCBLParams, DESMCParams, PDParams
 from ewrehab.control.fuzzy_pid import AFPID, CLASSIC_RULES, AFPIDParams, fuzzy_infer
 from ewrehab.plant.dynamics import nominal_model
 from ewrehab.control.rigid import RigidArm, simulate, sine_reference
@@ -169,8 +169,53 @@ def test_every_controller_tracks_a_sine_on_the_rigid_model_at_1khz():
     assert np.all(res["PD"][0] < 0.45)
     assert np.all(res["AFPID"][0] < 0.25)
     assert np.all(res["DESMC"][0] < 0.06)
-    # the ordering of Table 2: DE-SMC < AF-PID < PD in mean absolute error, every joint
-    assert np.all(res["DESMC"][1] < res["AFPID"][1]) and np.all(res["AFPID"][1] < res["PD"][1])
+
+
+def _hold_error(ctrl, d_nm):
+    """Steady |e| (rad) holding a pose against a constant matched disturbance d (N*m) on the rigid arm."""
+    q0 = np.array([-1.0, 0.1, 0.1])
+    hold = lambda t: Reference(q0, np.zeros(3), np.zeros(3))  # noqa: E731
+    r = simulate(TRUTH, ctrl, hold, 1.0, q0=q0, disturbance=lambda t: d_nm)
+    return np.abs(r["q_d"] - r["q"])[-100:].mean(axis=0)
+
+
+def test_desmc_fractional_term_rejects_a_matched_disturbance_that_a_pd_of_equal_stiffness_cannot():
+    # PD and DE-SMC with the same linear stiffness K = K3 Λ and damping B = M̄Λ + K3 (ω = 30 rad/s);
+    # the exact model, so that the only error source is a constant matched disturbance d
+    lam = 30.0
+    J = np.diag(TRUTH.mass(np.array([-1.0, 0.1, 0.1])))
+    k3 = J * lam
+    kp, kd = k3 * lam, J * lam + k3
+    d = np.array([1.0, 0.1, 0.05])
+    k2 = 2.0 * np.sqrt(d * kp / lam)  # ball radius (d / K2)^2 / lambda = d / (4 K): a quarter of PD's error
+    assert np.all(k2 > d)
+    pd = _hold_error(PD(PDParams(kp=tuple(kp), kd=tuple(kd)), model=TRUTH), d)
+    smc = _hold_error(DESMC(DESMCParams(lam=lam, k1=0.0, k2=tuple(k2), k3=tuple(k3)), model=TRUTH), d)
+    linear = _hold_error(DESMC(DESMCParams(lam=lam, k1=0.0, k2=0.0, k3=tuple(k3)), model=TRUTH), d)
+    # PD's error grows with the disturbance as d / K; without K2 the sliding-mode law is that linear
+    # controller (errors within 20 % of PD's); with K2 > d the error falls below (d / K2)^(1/beta) / lambda
+    np.testing.assert_allclose(pd, d / kp, rtol=0.2)
+    np.testing.assert_allclose(linear, pd, rtol=0.2)
+    assert np.all(smc < 0.5 * pd)
+    assert np.all(smc <= (d / k2) ** 2 / lam * 1.5)
+    pd2 = _hold_error(PD(PDParams(kp=tuple(kp), kd=tuple(kd)), model=TRUTH), 2 * d)
+    smc2 = _hold_error(DESMC(DESMCParams(lam=lam, k1=0.0, k2=tuple(k2), k3=tuple(k3)), model=TRUTH), 2 * d)
+    assert np.all(pd2 > 1.8 * pd) and np.all(smc2 < 0.5 * pd2)
+
+
+def test_boundary_layer_makes_the_reaching_law_continuous_and_equals_the_printed_law_outside():
+    arm = nominal_model(0.2, seed=1)
+    st, dt = JointState(np.array([-1.0, 0.0, 0.0]), np.zeros(3)), 1e-3
+    printed = DESMC(DESMCParams(k2=1.0, k3=0.0), model=arm)
+    layer = DESMCBL(DESMCBLParams(k2=1.0, k3=0.0, boundary_layer=0.1), model=arm)
+    for e in (1e-6, -1e-6):  # |s| = 40 e << phi: tau_c ~ 0 with the layer, about K2 sqrt|s| as printed
+        ref = Reference(st.q + e, np.zeros(3), np.zeros(3))
+        printed.update(st, ref, dt)
+        layer.update(st, ref, dt)
+        assert np.all(np.abs(layer.last_tau_c) < 0.01 * np.abs(printed.last_tau_c))
+    ref = Reference(st.q + 0.01, np.zeros(3), np.zeros(3))  # |s| = 0.4 > phi: identical
+    np.testing.assert_allclose(printed.update(st, ref, dt), layer.update(st, ref, dt), rtol=1e-12)
+    assert "boundary_layer.elbow" in [n for n, _, _ in DESMCBL.tunable()]
 
 
 class Delegate:

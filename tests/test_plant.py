@@ -473,7 +473,7 @@ def test_step_fast_is_step_without_the_copies():
         assert buf is None or o is buf  # one reused buffer
         buf = o
         np.testing.assert_array_equal(o, np.array([out.q, out.qd, out.q_human, out.qd_human, out.tau_cuff, out.f_sensor,
-                                                   out.tau_motor_applied]))
+                                                   out.tau_motor_applied, out.q_true, out.qd_true]))
         assert b.t == out.t
         kept.append((out, out.f_sensor.copy()))
     assert all(np.array_equal(out.f_sensor, f) for out, f in kept)  # step's arrays are the caller's

@@ -219,16 +219,83 @@ def fuse(
         out.print(f"fused force: {fused_out}; events: {events_path}")
 
 
-def _progress_printer(show: bool):
-    return (lambda msg: err.print(f"[dim]{msg}[/dim]")) if show else None
+class _Stages:
+    """Progress across weighted stages: in a terminal one bar with an ETA over all of them; otherwise
+    one line per finished stage (on stderr). ``advance(stage)`` returns the callback a stage
+    reports fractions of itself to; ``done(stage)`` closes it."""
+
+    def __init__(self, stages: dict[str, float], enabled: bool = True) -> None:
+        import time
+
+        self._time = time.perf_counter
+        self.weights = stages
+        self.enabled = enabled
+        self.live = enabled and err.is_terminal
+        self._done: dict[str, float] = {}
+        self._t0 = self._time()
+        self.bar = Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.percentage:>3.0f}%"),
+                            TimeRemainingColumn(), console=err, disable=not self.live)
+        self.task = self.bar.add_task(next(iter(stages)), total=sum(stages.values()))
+
+    def __enter__(self) -> "_Stages":
+        self.bar.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.bar.stop()
+
+    def advance(self, stage: str):
+        def cb(fraction: float) -> None:
+            w = min(self.weights[stage] * fraction, self.weights[stage] - self._done.get(stage, 0.0))
+            self._done[stage] = self._done.get(stage, 0.0) + w
+            self.bar.update(self.task, advance=w, description=stage)
+        return cb
+
+    def done(self, stage: str) -> None:
+        self.advance(stage)(1.0)
+        if self.enabled and not self.live:
+            err.print(f"{stage}: done at {self._time() - self._t0:.0f} s", highlight=False)
+
+
+def _pool(workers: int):
+    """A process pool of ``workers`` (spawned) for the tuner's swarms, or None for serial."""
+    if workers <= 1:
+        return None
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    return ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"))
+
+
+def _tune(stages: _Stages, seed: int, quick: bool, workers: int):
+    from .experiments.tracking import tune_controllers
+
+    if workers < 1:
+        raise UserInputError(f"--workers must be at least 1, got {workers}")
+    pool = None if quick else _pool(workers)  # a pool costs more than a quick tuning
+    try:
+        tuning = tune_controllers(seed=seed, quick=quick, map_fn=pool.map if pool else None,
+                                  advance=stages.advance("tuning"))
+    finally:
+        if pool:
+            pool.shutdown()
+    stages.done("tuning")
+    return tuning
 
 
 def _table2_rows(res) -> list[dict]:
-    return [{k: r[k] for k in ("controller", "joint", "max_abs_error_deg", "mean_abs_error_deg")} for r in res.table2]
+    return [{k: r[k] for k in ("controller", "joint", "max_abs_error_deg", "max_abs_error_sd", "mean_abs_error_deg",
+                               "mean_abs_error_sd", "torque_rate_nm_s", "hf_power_fraction")} for r in res.table2]
 
 
 def _table3_rows(res) -> list[dict]:
-    return [{k: r[k] for k in ("controller", "joint", "lambda", "t_pos_ms", "t_neg_ms")} for r in res.table3]
+    return [{k: r[k] for k in ("controller", "joint", "lambda", "lambda_sd", "t_pos_ms", "t_neg_ms")} for r in res.table3]
+
+
+def _tuning_json(tuning) -> dict:
+    return {"budgets": tuning.budgets, "spread": {n: tuning.spread(n) for n in tuning.budgets},
+            "tuned": [{"controller": t.name, "tuner_seed": t.tuner_seed, "gains": dict(zip(t.names, t.gains.tolist())),
+                       "cost": t.cost} for t in tuning.tuned]}
 
 
 def _print_table(title: str, rows: list[dict], cols: list[str]) -> None:
@@ -236,8 +303,14 @@ def _print_table(title: str, rows: list[dict], cols: list[str]) -> None:
     for c in cols:
         t.add_column(c, justify="right")
     for r in rows:
-        t.add_row(*[r[c] if isinstance(r[c], str) else _f(r[c]) for c in cols])
+        t.add_row(*[r[c] if isinstance(r[c], str) else f"{r[c]:.3g}" for c in cols])
     out.print(t)
+
+
+_WORKERS = Annotated[int, typer.Option(help="processes evaluating the tuner's swarms (1: serial)")]
+_T2_COLS = ["controller", "joint", "max_abs_error_deg", "max_abs_error_sd", "mean_abs_error_deg", "mean_abs_error_sd",
+            "torque_rate_nm_s"]
+_T3_COLS = ["controller", "joint", "lambda", "lambda_sd", "t_pos_ms", "t_neg_ms"]
 
 
 @app.command()
@@ -247,24 +320,23 @@ def tracking(
     quick: Annotated[bool, typer.Option(help="a few seconds of simulation, tiny tuning budget")] = False,
     out_dir: Annotated[Path, typer.Option("--out", help="report folder")] = Path("report/tracking"),
     as_json: Annotated[bool, typer.Option("--json", help="print one JSON object")] = False,
+    workers: _WORKERS = 2,
 ) -> None:
-    """Tune PD, AF-PID and DE-SMC by one IPSO budget, then Table 2 on other scenarios (Figs 10-11)."""
-    from .experiments.tracking import run_tracking, tune_controllers
+    """Tune PD, AF-PID, DE-SMC and DE-SMC-BL under the same bounds, then Table 2 on other scenarios (Figs 10-11)."""
+    from .experiments.tracking import run_tracking
     from .report import write_page
     from .report_control import tracking_section
 
-    prog = _progress_printer(not as_json and err.is_terminal)
-    tuning = tune_controllers(seed=seed, quick=quick, progress=prog)
-    res = run_tracking(tuning, seed=seed, quick=quick, progress=prog)
+    with _Stages({"tuning": 0.9, "evaluation": 0.1}, enabled=not as_json) as st:
+        tuning = _tune(st, seed, quick, workers)
+        res = run_tracking(tuning, seed=seed, quick=quick, advance=st.advance("evaluation"))
+        st.done("evaluation")
     out_dir.mkdir(parents=True, exist_ok=True)
     index = write_page(out_dir, "Trajectory tracking", tracking_section(res, out_dir))
     if as_json:
-        _print_json({"table2": _table2_rows(res), "fig10": res.fig10, "budget": res.budget,
-                     "tuned": [{"controller": t.name, "gains": dict(zip(t.names, t.gains.tolist())), "cost": t.cost}
-                               for t in res.tuned], "report": str(index)})
+        _print_json({"table2": _table2_rows(res), "fig10": res.fig10, **_tuning_json(tuning), "report": str(index)})
         return
-    _print_table("Table 2: tracking error (deg)", _table2_rows(res),
-                 ["controller", "joint", "max_abs_error_deg", "mean_abs_error_deg"])
+    _print_table("Table 2: tracking error (deg), mean and SD over evaluation seeds", _table2_rows(res), _T2_COLS)
     out.print(f"report: {index}")
 
 
@@ -276,25 +348,27 @@ def compliance(
     gain: Annotated[float, typer.Option(help="Kalman gain of the fused input")] = 0.4,
     out_dir: Annotated[Path, typer.Option("--out", help="report folder")] = Path("report/compliance"),
     as_json: Annotated[bool, typer.Option("--json", help="print one JSON object")] = False,
+    workers: _WORKERS = 2,
 ) -> None:
-    """Active training per joint: t_pos, t_neg and lambda (Eq 32, Table 3); variable damping."""
+    """Active training per joint with sEMG: t_pos, t_neg and lambda (Eq 32, Table 3); variable damping."""
     from .experiments.compliance import run_compliance
-    from .experiments.tracking import tune_controllers
     from .fusion.chain import ChainConfig
     from .report import write_page
     from .report_control import compliance_section
 
     ChainConfig(gain=gain)  # reject a bad gain before the long tuning
-    prog = _progress_printer(not as_json and err.is_terminal)
-    tuning = tune_controllers(seed=seed, quick=quick, progress=prog)
-    res = run_compliance(tuning.controllers, tuning.controllers["PD"], seed=seed, quick=quick, gain=gain, progress=prog)
+    with _Stages({"tuning": 0.6, "compliance": 0.4}, enabled=not as_json) as st:
+        tuning = _tune(st, seed, quick, workers)
+        res = run_compliance(tuning.controllers, tuning.controllers["PD"], seed=seed, quick=quick, gain=gain,
+                             plant_params=tuning.plant_params, advance=st.advance("compliance"))
+        st.done("compliance")
     out_dir.mkdir(parents=True, exist_ok=True)
     index = write_page(out_dir, "Compliance control", compliance_section(res, out_dir))
     if as_json:
-        _print_json({"table3": _table3_rows(res), "t_react_ms": res.t_react_ms,
+        _print_json({"table3": _table3_rows(res), "t_react_ms": res.t_react_ms, "sweep": res.sweep,
                      "variable_damping": res.variable_damping, "report": str(index)})
         return
-    _print_table("Table 3: compliance coefficient", _table3_rows(res), ["controller", "joint", "lambda", "t_pos_ms", "t_neg_ms"])
+    _print_table("Table 3: compliance coefficient, mean and SD over subjects", _table3_rows(res), _T3_COLS)
     out.print("t_react: " + ", ".join(f"{j} {_f(v, 0)} ms" for j, v in res.t_react_ms.items()))
     out.print(f"report: {index}")
 
@@ -306,33 +380,40 @@ def reproduce(
     quick: Annotated[bool, typer.Option(help="short runs for a smoke test")] = False,
     out_dir: Annotated[Path, typer.Option("--out", help="report folder")] = Path("report"),
     as_json: Annotated[bool, typer.Option("--json", help="print one JSON object")] = False,
+    workers: _WORKERS = 2,
 ) -> None:
     """Fusion, tracking and compliance: Tables 1-3 beside the paper's in one report."""
     from .experiments.compliance import run_compliance
-    from .experiments.fusion import FusionExperimentConfig, run_fusion_experiment
-    from .experiments.tracking import run_tracking, tune_controllers
+    from .experiments.fusion import FusionExperimentConfig, run_fusion_experiment, total_samples
+    from .experiments.tracking import run_tracking
     from .report import write_page, write_report
-    from .report_control import compliance_section, reproduce_summary, tracking_section
+    from .report_control import compliance_section, reproduce_header, reproduce_summary, tracking_section
 
-    prog = _progress_printer(not as_json and err.is_terminal)
-    fusion_res = run_fusion_experiment(FusionExperimentConfig(seed=seed, cycles=14 if quick else 30))
-    write_report(fusion_res, out_dir / "fusion")
-    if prog:
-        prog("fusion done")
-    tuning = tune_controllers(seed=seed, quick=quick, progress=prog)
-    track = run_tracking(tuning, seed=seed, quick=quick, progress=prog)
-    comp = run_compliance(tuning.controllers, tuning.controllers["PD"], seed=seed, quick=quick, progress=prog)
+    command = f"ewrehab reproduce --seed {seed}{' --quick' if quick else ''} --workers {workers}"
+    with _Stages({"fusion": 0.04, "tuning": 0.62, "evaluation": 0.06, "compliance": 0.28}, enabled=not as_json) as st:
+        fcfg = FusionExperimentConfig(seed=seed, cycles=14 if quick else 30)
+        adv, n_fusion = st.advance("fusion"), total_samples(fcfg)
+        fusion_res = run_fusion_experiment(fcfg, progress=lambda n: adv(n / n_fusion))
+        write_report(fusion_res, out_dir / "fusion")
+        st.done("fusion")
+        tuning = _tune(st, seed, quick, workers)
+        track = run_tracking(tuning, seed=seed, quick=quick, advance=st.advance("evaluation"))
+        st.done("evaluation")
+        comp = run_compliance(tuning.controllers, tuning.controllers["PD"], seed=seed, quick=quick,
+                              plant_params=tuning.plant_params, advance=st.advance("compliance"))
+        st.done("compliance")
     out_dir.mkdir(parents=True, exist_ok=True)
-    body = (reproduce_summary(fusion_res, track, comp) + tracking_section(track, out_dir)
-            + compliance_section(comp, out_dir))
+    body = (reproduce_header(track, comp, seed, command) + reproduce_summary(fusion_res, track, comp)
+            + tracking_section(track, out_dir) + compliance_section(comp, out_dir))
     index = write_page(out_dir, "ewrehab: the paper's Tables 1-3 from simulation", body)
     if as_json:
         _print_json({"table1": fusion_res.table1(), "table2": _table2_rows(track), "table3": _table3_rows(comp),
-                     "t_react_ms": comp.t_react_ms, "variable_damping": comp.variable_damping, "report": str(index)})
+                     "t_react_ms": comp.t_react_ms, "variable_damping": comp.variable_damping, "sweep": comp.sweep,
+                     **_tuning_json(tuning), "report": str(index)})
         return
     _print_table("Table 1", fusion_res.table1(), ["gain", "start_force_n", "end_force_n", "duration_s", "lead_time_ms"])
-    _print_table("Table 2 (deg)", _table2_rows(track), ["controller", "joint", "max_abs_error_deg", "mean_abs_error_deg"])
-    _print_table("Table 3", _table3_rows(comp), ["controller", "joint", "lambda", "t_pos_ms", "t_neg_ms"])
+    _print_table("Table 2 (deg), mean and SD over evaluation seeds", _table2_rows(track), _T2_COLS)
+    _print_table("Table 3, mean and SD over subjects", _table3_rows(comp), _T3_COLS)
     out.print(f"report: {index}")
 
 

@@ -73,18 +73,22 @@ def figures(result: FusionResult, out: Path) -> dict[str, str]:
     for ax, r in zip(axs.ravel(), [r for r in result.runs if r.gain < 1][:4]):
         ax.plot(t, r.output.f_measured[sl, 0], color="C3", label="measured")
         ax.plot(t, r.output.fused[sl, 0], color="C0", label="fused")
-        ax.axhline(result.config.chain.threshold_n, color="k", lw=0.5, ls="--")
+        thr = result.config.chain.threshold_n
+        ax.axhline(thr, color="k", lw=0.5, ls="--", label=f"{thr:g} N threshold")
         ax.set_title(f"K = {r.gain:g}")
-    axs[0, 0].legend()
+    axs[0, 0].legend(fontsize=7, loc="upper right")
     for ax in axs[1]:
         ax.set_xlabel("time (s)")
+    for ax in axs[:, 0]:
+        ax.set_ylabel("force (N)")
     names["Fig 7: Kalman fusion at each gain"] = save_figure(fig, out / "fig7_fusion_gains.png")
 
     sl13 = _window(result, 10)
     fig, ax = plt.subplots(figsize=(9, 3))
     ax.plot(rec.t[sl13], o.f_measured[sl13, 0], color="C3", label="measured")
     ax.plot(rec.t[sl13], o.fused[sl13, 0], color="C0", label=f"fused (K = {run.gain:g})")
-    ax.axhline(result.config.chain.threshold_n, color="k", lw=0.5, ls="--")
+    ax.axhline(result.config.chain.threshold_n, color="k", lw=0.5, ls="--",
+               label=f"{result.config.chain.threshold_n:g} N threshold")
     ax.set_xlabel("time (s)")
     ax.set_ylabel("force (N)")
     ax.legend()
@@ -95,6 +99,13 @@ def figures(result: FusionResult, out: Path) -> dict[str, str]:
 def fmt(v: float | None, nd: int = 2) -> str:
     """A number for a table; n/a for None, NaN or inf."""
     return "n/a" if v is None or not np.isfinite(v) else f"{v:.{nd}f}"
+
+
+def fmt_sig(v: float | None, sig: int = 3) -> str:
+    """A number to ``sig`` significant digits (so that no small value reads 0.00); n/a for None, NaN, inf."""
+    if v is None or not np.isfinite(v):
+        return "n/a"
+    return "0" if v == 0 else f"{v:#.{sig}g}".rstrip(".")
 
 
 def write_report(result: FusionResult, out: str | Path) -> Path:

@@ -7,96 +7,186 @@ import html
 import json
 from pathlib import Path
 
-from .report import figures_html, fmt, save_figure  # first: selects matplotlib's Agg backend
+from .report import figures_html, fmt, fmt_sig, save_figure  # first: selects matplotlib's Agg backend
 
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from .control.types import JOINTS  # noqa: E402
 from .experiments.compliance import PAPER_TABLE3, ComplianceResult  # noqa: E402
-from .experiments.tracking import PAPER_TABLE2, TrackingResult  # noqa: E402
+from .experiments.tracking import MODEL_ERROR, PAPER_ROW, PAPER_TABLE2, TrackingResult  # noqa: E402
+
+
+COLORS = {"PD": "C0", "AF-PID": "C1", "DE-SMC": "C3", "DE-SMC-BL": "C2"}
+
+
+def _err_caption(res: TrackingResult, scen: list[str]) -> str:
+    """Mean |e| (deg) per controller and joint over the scenarios shown."""
+    parts = []
+    for ctl, logs in res.logs.items():
+        e = np.mean([np.degrees(np.abs(logs[s].q_ref - logs[s].q)).mean(axis=0) for s in scen], axis=0)
+        parts.append(f"{ctl} " + "/".join(fmt_sig(v) for v in e))
+    return "mean |e| (deg, elbow/wrist/radioulnar): " + "; ".join(parts)
 
 
 def tracking_figures(res: TrackingResult, out: Path) -> dict[str, str]:
-    """Fig 10 (test signals) and Fig 11 (human-like with disturbance): reference and each controller."""
+    """Fig 10 (test signals) and Fig 11 (human-like with disturbance): reference and each
+    controller, with each controller's error in a panel under every trajectory panel; and the
+    tuning's convergence (best cost against closed-loop runs, every tuner seed)."""
     names = {}
+    any_logs = next(iter(res.logs.values()))
     for fig_name, keys in (("fig10", ("pulse", "triangle", "sine")), ("fig11", None)):
-        any_logs = next(iter(res.logs.values()))
         scen = list(keys) if keys else [k for k in any_logs if k.startswith("human-like")][:1]
-        fig, axs = plt.subplots(len(scen), 3, figsize=(11, 2.6 * len(scen)), squeeze=False)
+        fig, axs = plt.subplots(2 * len(scen), 3, figsize=(11, 3.6 * len(scen) + 0.6), squeeze=False,
+                                gridspec_kw={"height_ratios": [2, 1] * len(scen)})
         for r, s in enumerate(scen):
             for j, joint in enumerate(JOINTS):
-                ax = axs[r, j]
+                ax, ae = axs[2 * r, j], axs[2 * r + 1, j]
                 first = True
                 for ctl, logs in res.logs.items():
                     log = logs[s]
                     if first:
                         ax.plot(log.t, np.degrees(log.q_ref[:, j]), "k--", lw=1, label="reference")
                         first = False
-                    ax.plot(log.t, np.degrees(log.q[:, j]), lw=0.9, label=ctl)
+                    ax.plot(log.t, np.degrees(log.q[:, j]), lw=0.8, color=COLORS.get(ctl), label=ctl)
+                    ae.plot(log.t, np.degrees(log.q[:, j] - log.q_ref[:, j]), lw=0.7, color=COLORS.get(ctl))
                 ax.set_title(f"{s}: {joint}", fontsize=9)
                 ax.set_ylabel("angle (deg)")
-        axs[0, 0].legend(fontsize=7)
+                ae.set_ylabel("error (deg)")
+                ae.axhline(0.0, color="k", lw=0.4)
         for ax in axs[-1]:
             ax.set_xlabel("time (s)")
+        h, lab = axs[0, 0].get_legend_handles_labels()
+        fig.legend(h, lab, loc="upper center", ncol=len(lab), fontsize=8, frameon=False)
+        fig.tight_layout(rect=(0, 0, 1, 1 - 0.35 / fig.get_figheight()))
         caption = ("Fig 10: pulse, triangular and sinusoidal references, no disturbance" if keys
-                   else "Fig 11: human-like minimum-jerk trajectories with disturbance")
-        names[caption] = save_figure(fig, out / f"{fig_name}_tracking.png")
+                   else f"Fig 11: human-like minimum-jerk trajectory with disturbance ({scen[0]})")
+        names[f"{caption}; {_err_caption(res, scen)}"] = save_figure(fig, out / f"{fig_name}_tracking.png")
+    fig, ax = plt.subplots(figsize=(8, 3.6))
+    for t in res.tuning.tuned:
+        ls = "-" if t.tuner_seed % 1000 == 0 else "--"
+        ax.plot(t.evals, t.history, ls, color=COLORS.get(t.name), label=f"{t.name} (tuner seed {t.tuner_seed})")
+    ax.set_xlabel("closed-loop runs (training scenario)")
+    ax.set_ylabel("best cost so far")
+    ax.set_yscale("log")
+    ax.legend(fontsize=7, loc="center left", bbox_to_anchor=(1.01, 0.5))
+    spread = "; ".join(f"{n} {100 * res.tuning.spread(n):.1f} %" for n in res.tuning.budgets)
+    names[f"Tuning convergence: best cost against runs; spread of the final costs over tuner seeds: {spread}"] = \
+        save_figure(fig, out / "tuning_convergence.png")
     return names
 
 
 def compliance_figures(res: ComplianceResult, out: Path) -> dict[str, str]:
-    """Fig 15: interaction force against joint position, DE-SMC with the fused input."""
-    fig, axs = plt.subplots(1, 3, figsize=(11, 3.2))
-    for ax, joint in zip(axs, JOINTS):
-        log = res.logs.get(joint)
-        if log is None:
-            continue
-        j = JOINTS.index(joint)
-        ax.plot(np.degrees(log.q[:, j]), log.measured_n[:, j], lw=0.6)
-        ax.axhspan(-2.0, 2.0, color="0.85")
-        ax.set_xlabel(f"{joint} angle (deg)")
-        ax.set_ylabel("interaction force (N)")
-    return {"Fig 15: force against position (DE-SMC, fused input); grey: the 2 N transition zone":
-            save_figure(fig, out / "fig15_force_position.png")}
+    """Fig 15 (interaction force against joint position, DE-SMC with the fused input) and lambda
+    against the simulated EMD and the fusion gain."""
+    names = {}
+    joints = [j for j in JOINTS if j in res.logs]
+    if joints:
+        fig, axs = plt.subplots(1, len(joints), figsize=(4 * len(joints), 3.2), squeeze=False)
+        for ax, joint in zip(axs[0], joints):
+            log = res.logs[joint]
+            j = JOINTS.index(joint)
+            ax.axhspan(-2.0, 2.0, color="0.85", label="2 N transition zone")
+            ax.plot(np.degrees(log.q[:, j]), log.measured_n[:, j], lw=0.6)
+            ax.set_xlabel(f"{joint} angle (deg)")
+            ax.set_ylabel("interaction force (N)")
+        axs[0, 0].legend(fontsize=7, loc="upper right")
+        names["Fig 15: force against position (DE-SMC, fused input); grey: the 2 N transition zone"] = \
+            save_figure(fig, out / "fig15_force_position.png")
+    if res.sweep:
+        fig, ax = plt.subplots(figsize=(6.5, 3.6))
+        for k in sorted({r["gain"] for r in res.sweep}):
+            rows = sorted((r for r in res.sweep if r["gain"] == k), key=lambda r: r["emd_ms"])
+            ax.plot([r["emd_ms"] for r in rows], [r["lambda"] for r in rows], "o-", label=f"K = {k:g}")
+        ax.axhline(1.0, color="k", lw=0.5, ls="--", label="measured force only")
+        ax.set_xlabel("simulated electromechanical delay (ms)")
+        ax.set_ylabel("compliance coefficient lambda")
+        ax.legend(fontsize=7, loc="center left", bbox_to_anchor=(1.01, 0.5))
+        j = res.sweep[0]["joint"]
+        names[f"lambda against the subject's electromechanical delay and the fusion gain K ({j}, tuned PD, seed "
+              f"{res.seeds[0]}); each point against its own measured-force reference"] = \
+            save_figure(fig, out / "lambda_emd_gain.png")
+    return names
+
+
+def _pm(m: float, sd: float) -> str:
+    return f"{fmt_sig(m)} &plusmn; {fmt_sig(sd, 2)}"
 
 
 def tracking_section(res: TrackingResult, out: Path) -> str:
-    """HTML for Table 2 beside the paper's, the tuning budget and gains; writes figures and JSON."""
-    (out / "table2.json").write_text(json.dumps({"table2": res.table2, "fig10": res.fig10}, indent=2) + "\n")
+    """HTML for Table 2 beside the paper's, the limits, budgets, convergence and gains; writes figures and JSON."""
+    tun = res.tuning
+    lim = tun.limits
+    (out / "table2.json").write_text(json.dumps({
+        "table2": res.table2, "fig10": res.fig10, "seeds": list(res.seeds), "budgets": tun.budgets,
+        "tuned": [{"controller": t.name, "tuner_seed": t.tuner_seed, "cost": t.cost, "history": t.history,
+                   "evals": t.evals, "gains": dict(zip(t.names, t.gains.tolist()))} for t in tun.tuned],
+        "limits": {k: getattr(lim, k).tolist() for k in ("inertia", "omega_n", "k_max", "b_max", "ki_max", "tau_max",
+                                                        "rate_max")} | {"delay_s": lim.delay_s}}, indent=2) + "\n")
     rows = []
     for r in res.table2:
-        p = PAPER_TABLE2[r["controller"]]
+        p = PAPER_TABLE2[PAPER_ROW[r["controller"]]]
         j = JOINTS.index(r["joint"])
-        rows.append(f"<tr><td>{r['controller']}</td><td>{r['joint']}</td><td>{fmt(r['max_abs_error_deg'])}</td>"
-                    f"<td>{fmt(p['max'][j])}</td><td>{fmt(r['mean_abs_error_deg'])}</td><td>{fmt(p['mean'][j])}</td></tr>")
-    tuned = "".join(f"<li>{t.name}: cost {t.cost:.4g}; " + ", ".join(f"{n} = {v:.4g}" for n, v in zip(t.names, t.gains))
-                    + "</li>" for t in res.tuned)
+        rows.append(f"<tr><td>{r['controller']}</td><td>{r['joint']}</td>"
+                    f"<td>{_pm(r['max_abs_error_deg'], r['max_abs_error_sd'])}</td><td>{fmt(p['max'][j])}</td>"
+                    f"<td>{_pm(r['mean_abs_error_deg'], r['mean_abs_error_sd'])}</td><td>{fmt(p['mean'][j])}</td>"
+                    f"<td>{fmt_sig(r['torque_rate_nm_s'])}</td><td>{fmt(100 * r['hf_power_fraction'], 1)}</td>"
+                    f"<td>{fmt(100 * r['saturated_fraction'], 1)}</td></tr>")
+    lim_rows = "".join(f"<tr><td>{joint}</td><td>{fmt_sig(lim.inertia[j])}</td><td>{fmt_sig(lim.k_max[j])}</td>"
+                       f"<td>{fmt_sig(lim.b_max[j])}</td><td>{fmt_sig(lim.ki_max[j])}</td><td>{fmt_sig(lim.tau_max[j])}</td>"
+                       f"<td>{fmt_sig(lim.rate_max[j])}</td></tr>" for j, joint in enumerate(JOINTS))
+    bud = []
+    for name, b in tun.budgets.items():
+        runs = [t for t in tun.tuned if t.name == name]
+        bud.append(f"<tr><td>{name}</td><td>{len(runs[0].gains)}</td><td>{b}</td><td>{len(runs)}</td>"
+                   f"<td>{', '.join(fmt_sig(t.cost, 4) for t in runs)}</td><td>{fmt(100 * tun.spread(name), 1)} %</td></tr>")
+    tuned = "".join(f"<li>{t.name} (tuner seed {t.tuner_seed}): cost {fmt_sig(t.cost, 4)}; "
+                    + ", ".join(f"{n} = {v:.4g}" for n, v in zip(t.names, t.gains)) + "</li>" for t in tun.tuned)
     return f"""<h2>Table 2: tracking error (deg), ours beside the paper's</h2>
-<p>Every controller was tuned by IPSO with the same budget ({res.budget} closed-loop evaluations) and the same
-cost (ITAE of the joint error plus {res.effort_weight:g} x mean squared torque) on a training scenario
-(a minimum-jerk sequence with disturbance), then evaluated on other minimum-jerk sequences and
-disturbance seeds. Trajectories are minimum-jerk profiles within human ranges, not measured human motion.</p>
-<table><tr><th>controller</th><th>joint</th><th>max</th><th>paper</th><th>mean</th><th>paper</th></tr>{''.join(rows)}</table>
+<p>Every controller was tuned by IPSO on a training scenario (a minimum-jerk sequence with a disturbance) under
+the same physical bounds and cost, with a budget proportional to its number of gains and from
+{len([t for t in tun.tuned if t.name == 'PD'])} tuner seeds (the best is kept), then evaluated on
+{len(res.seeds)} other minimum-jerk sequences, disturbances and sensor-noise seeds ({', '.join(map(str, res.seeds))}):
+mean &plusmn; SD over those seeds. Cost: each joint's mean |error| as a fraction of its range plus
+{tun.rate_weight:g} x its RMS torque rate as a fraction of (torque limit / 10 ms), summed over joints.
+Columns after the paper's: RMS rate of the applied torque (N&middot;m/s), share of its power above 100 Hz, and the
+time at the torque limit. DE-SMC is Eq 25 as printed; DE-SMC-BL replaces sgn s by sat(s/&phi;) (&phi; tuned).</p>
+<table><tr><th>controller</th><th>joint</th><th>max</th><th>paper</th><th>mean</th><th>paper</th>
+<th>torque rate</th><th>&gt;100 Hz (%)</th><th>saturated (%)</th></tr>{''.join(rows)}</table>
+<h3>The shared bounds</h3>
+<p>Loop dead time {1e3 * lim.delay_s:.2f} ms (actuation delay, hold, velocity estimate, current loop) and a
+{lim.phase_margin_deg:g}&deg; phase margin give &omega;<sub>n</sub> &le; {lim.omega_n[0]:.1f} rad/s; with the nominal
+inertia J: stiffness K &le; J&omega;<sub>n</sub>&sup2;, damping B &le; 2J&omega;<sub>n</sub>, integral gain
+&le; K<sub>max</sub>&omega;<sub>n</sub>/4, for each controller's linearised gains (docs/control.md).</p>
+<table><tr><th>joint</th><th>J (kg&middot;m&sup2;)</th><th>K max (N&middot;m/rad)</th><th>B max (N&middot;m&middot;s/rad)</th>
+<th>Ki max</th><th>torque limit (N&middot;m)</th><th>rate limit (N&middot;m/s)</th></tr>{lim_rows}</table>
+<h3>Tuning budgets and convergence</h3>
+<table><tr><th>controller</th><th>gains</th><th>runs per tuning</th><th>tunings</th><th>final costs</th>
+<th>spread</th></tr>{''.join(bud)}</table>
 <p>Tuned gains:</p><ul>{tuned}</ul>
 {figures_html(tracking_figures(res, out))}"""
 
 
 def compliance_section(res: ComplianceResult, out: Path) -> str:
-    """HTML for Table 3 beside the paper's and the variable-damping comparison; writes figures and JSON."""
+    """HTML for Table 3 beside the paper's, the variable-damping comparison and the lambda sweep; writes figures and JSON."""
     (out / "table3.json").write_text(json.dumps({"table3": res.table3, "t_react_ms": res.t_react_ms,
-                                                 "variable_damping": res.variable_damping}, indent=2) + "\n")
+                                                 "variable_damping": res.variable_damping, "sweep": res.sweep,
+                                                 "seeds": list(res.seeds)}, indent=2) + "\n")
     rows = []
     for r in res.table3:
-        p = PAPER_TABLE3[r["controller"]][JOINTS.index(r["joint"])]
-        rows.append(f"<tr><td>{r['controller']}</td><td>{r['joint']}</td><td>{fmt(r['lambda'])}</td><td>{fmt(p)}</td>"
-                    f"<td>{fmt(r['t_pos_ms'], 0)}</td><td>{fmt(r['t_neg_ms'], 0)}</td></tr>")
-    vd = "".join(f"<tr><td>{r['joint']}</td><td>{r['damping']}</td><td>{fmt(r['lambda'])}</td>"
+        p = PAPER_TABLE3[PAPER_ROW[r["controller"]]][JOINTS.index(r["joint"])]
+        rows.append(f"<tr><td>{r['controller']}</td><td>{r['joint']}</td><td>{_pm(r['lambda'], r['lambda_sd'])}</td>"
+                    f"<td>{fmt(p)}</td><td>{fmt(r['t_pos_ms'], 0)}</td><td>{fmt(r['t_neg_ms'], 0)}</td></tr>")
+    vd = "".join(f"<tr><td>{r['joint']}</td><td>{r['damping']}</td><td>{fmt_sig(r['lambda'])}</td>"
                  f"<td>{fmt(r['peak_jerk_rad_s3'], 0)}</td></tr>" for r in res.variable_damping)
     react = ", ".join(f"{j} {fmt(v, 0)} ms" for j, v in res.t_react_ms.items())
     return f"""<h2>Table 3: compliance coefficient (Eq 32), ours beside the paper's</h2>
-<p>Active training, {res.cycles} intended pulses per joint, fused input at K = {res.gain:g}.
-t_react (reference: measured force only, PD) = {react}; the paper assumed 400 ms.</p>
+<p>Active training, {res.cycles} intended pulses per joint and subject, fused input at K = {res.gain:g}, subject seeds
+{', '.join(map(str, res.seeds))} (mean &plusmn; SD). Delays run from the drive onset to the instant the change of the
+robot's true velocity since that onset, in the intended direction, reaches 20 % of its peak (the robot is not
+always at rest when a pulse starts). &lambda; = t_react / ((t_pos + t_neg)/2), both directions weighted equally as in
+t_react (reference: measured force only, tuned PD) = {react}; the paper assumed 400 ms. The wrist has no sEMG channel
+in the virtual subject, so it has no &lambda; row (its &lambda; would be 1 by construction).</p>
 <table><tr><th>controller</th><th>joint</th><th>&lambda;</th><th>paper</th><th>t_pos (ms)</th><th>t_neg (ms)</th></tr>{''.join(rows)}</table>
 <h2>Beyond the paper: variable-damping admittance (DE-SMC, fused input)</h2>
 <table><tr><th>joint</th><th>damping</th><th>&lambda;</th><th>peak jerk (rad/s&sup3;)</th></tr>{vd}</table>
@@ -125,19 +215,58 @@ def reproduce_summary(fusion_res, track: TrackingResult, comp: ComplianceResult)
                      f"(start lead {fmt(k04['start_lead_ms'], 1)} ms, end lead {fmt(k04['end_lead_ms'], 1)} ms; see docs/results.md).")
         lines.append(f"End force at K = 0.4: ours {fmt(k04['end_force_n'])} N, paper {paper1[0.4]['end_force_n']} N.")
     for j, joint in enumerate(JOINTS):
-        ours = {r["controller"]: r["mean_abs_error_deg"] for r in track.table2 if r["joint"] == joint}
+        ours = {r["controller"]: r["mean_abs_error_deg"] for r in track.table2
+                if r["joint"] == joint and r["controller"] in PAPER_TABLE2}
         paper = {c: PAPER_TABLE2[c]["mean"][j] for c in PAPER_TABLE2}
         same = _ranking(ours) == _ranking(paper)
+        scale = np.mean([ours[c] / paper[c] for c in ours])
         lines.append(f"Table 2, {joint}, mean error ranking: ours {_ranking(ours)}, paper {_ranking(paper)}"
-                     f"{'' if same else ' (differs)'}.")
-        lam = {r["controller"]: r["lambda"] for r in comp.table3 if r["joint"] == joint}
+                     f"{'' if same else ' (differs)'}; our errors are {fmt_sig(scale, 2)} x the paper's on average.")
+        lam = {r["controller"]: r["lambda"] for r in comp.table3 if r["joint"] == joint and r["controller"] in PAPER_TABLE3}
+        if not lam:
+            lines.append(f"Table 3, {joint}: no lambda (no sEMG channel for this joint in the virtual subject); "
+                         f"the paper's is {', '.join(f'{c} {fmt(PAPER_TABLE3[c][j])}' for c in PAPER_TABLE3)}.")
+            continue
         lam_p = {c: PAPER_TABLE3[c][j] for c in PAPER_TABLE3}
         same3 = _ranking(lam, True) == _ranking(lam_p, True)
         lines.append(f"Table 3, {joint}, lambda ranking: ours {_ranking(lam, True)}, paper {_ranking(lam_p, True)}"
-                     f"{'' if same3 else ' (differs)'}; DE-SMC lambda ours {fmt(lam.get('DE-SMC', float('nan')))}, "
+                     f"{'' if same3 else ' (differs)'}; DE-SMC lambda ours {fmt_sig(lam.get('DE-SMC', float('nan')))}, "
                      f"paper {fmt(lam_p['DE-SMC'])}.")
+    lines += [
+        "The paper's plant, disturbance, tuning budget and cost are not published; ours are stated above and in "
+        "docs/results.md, so the comparison is between controllers under the same bounds, not with the paper's "
+        "absolute errors.",
+        "DE-SMC-BL (Eq 25 with sgn s replaced by sat(s/phi)) is not in the paper; DE-SMC is Eq 25 as printed.",
+        "Delays for lambda are measured from the robot's motion at each pulse onset, not from rest, and the wrist "
+        "has no lambda row (no sEMG channel).",
+    ]
     items = "".join(f"<li>{html.escape(x)}</li>" for x in lines)
     return f"""<h2>Table 1: force-sEMG fusion (full report: <a href="fusion/index.html">fusion</a>)</h2>
 <table><tr><th>K</th><th>start (N)</th><th>paper</th><th>end (N)</th><th>paper</th><th>duration (s)</th><th>paper</th>
 <th>lead t<sub>a</sub> (ms)</th></tr>{rows1}</table>
 <h2>Where we differ from the paper</h2><ul>{items}</ul>"""
+
+
+def reproduce_header(track: TrackingResult, comp: ComplianceResult, fusion_seed: int, command: str) -> str:
+    """The report's first lines: what was simulated (subject, plant, imperfections, seeds) and
+    which version and configuration made it."""
+    from . import __version__
+
+    p = track.tuning.plant_params
+    h = p.hardware
+    imp = ("none (ideal plant)" if h is None else
+           f"encoders {', '.join(f'{c:.0f}' for c in h.encoder_counts_per_rev)} counts/rev with velocity from count "
+           f"differences through a {h.velocity_filter_hz} Hz low-pass; {h.actuation_delay_ticks} control period(s) of "
+           f"actuation delay; torque quantum {', '.join(f'{x:.4g}' for x in h.torque_resolution_nm)} N·m; torque-rate "
+           f"limit {h.torque_rate_limit_nm_s} N·m/s; current loop {h.current_loop_hz} Hz; force sensor noise "
+           f"{p.sensor_noise_n:g} N, resolution {p.sensor_resolution_n:g} N, bias drift {h.sensor_drift_n_per_sqrt_s:g} "
+           f"N/√s; controller models with ±{100 * MODEL_ERROR:g} % lumped error (inertia, gravity)")
+    lines = [
+        f"Made by ewrehab {__version__} with: {command}.",
+        f"Simulated: the virtual subject (seeds {', '.join(map(str, comp.seeds))} in active training; seed {fusion_seed} "
+        f"for Table 1) on the MuJoCo robot with the passive patient arm in a compliant cuff, at {p.fs_hz:g} Hz.",
+        f"Plant imperfections: {imp}.",
+        f"Tracking: tuned on a training scenario, Table 2 over evaluation seeds {', '.join(map(str, track.seeds))}; "
+        f"budgets {', '.join(f'{k} {v}' for k, v in track.tuning.budgets.items())} runs per tuning.",
+    ]
+    return "<ul>" + "".join(f"<li>{html.escape(x)}</li>" for x in lines) + "</ul>"

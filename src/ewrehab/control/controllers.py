@@ -124,6 +124,28 @@ class TunableController:
         """Controller from a gain vector; ``fixed`` holds the non-tuned parameters."""
         return cls(cls.Params(**fixed, **cls.Params.vector_fields(v)), model=model)
 
+    def stiffness(self, inertia: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Linearised per-joint stiffness K (N*m/rad), damping B (N*m*s/rad) and integral gain
+        (N*m/(rad*s)) about the reference, at their largest, for joint inertias ``inertia``."""
+        raise NotImplementedError
+
+    def within(self, limits) -> bool:
+        """True when :meth:`stiffness` respects a :class:`~ewrehab.control.limits.LoopLimits`."""
+        k, b, ki = self.stiffness(limits.inertia)
+        tol = 1.0 + 1e-9
+        return bool(np.all(k <= limits.k_max * tol) and np.all(b <= limits.b_max * tol)
+                    and np.all(ki <= limits.ki_max * tol))
+
+    @classmethod
+    def tuning_bounds(cls, limits) -> list[tuple[float, float]]:
+        """Per-entry search box (order of :meth:`tunable`) scaled to ``limits``: each gain at most
+        what the ceilings allow on its own, three decades below that at least."""
+        raise NotImplementedError
+
+    @staticmethod
+    def _box(upper: np.ndarray, decades: float = 3.0) -> list[tuple[float, float]]:
+        return [(float(u) * 10.0**-decades, float(u)) for u in upper]
+
 
 def _vec(x: np.ndarray) -> np.ndarray:
     return np.asarray(x, dtype=np.float64)
@@ -178,6 +200,14 @@ class PD(TunableController):
 
     Params = PDParams
 
+    def stiffness(self, inertia: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """K = Kp, B = Kd, no integral."""
+        return np.array(self.params.kp), np.array(self.params.kd), np.zeros(3)
+
+    @classmethod
+    def tuning_bounds(cls, limits) -> list[tuple[float, float]]:
+        return cls._box(limits.k_max) + cls._box(limits.b_max)
+
     def __init__(self, params: PDParams | None = None, model: DynamicsModel | None = None) -> None:
         super().__init__(params, model)
         p = self.params
@@ -215,7 +245,8 @@ class DESMCParams(GainParams):
     ``lam`` = Λ (1/s) of Eqs 19/22; ``omega`` = Ω (1/s) of Eq 19, ``None`` meaning Ω = Λ (then
     θ̈_r = d/dt θ̇_r, which the Lyapunov argument of Eqs 26-30 needs); ``k1``, ``k2``, ``k3``
     the reaching-law gains of Eq 25 in N*m/(rad/s)^alpha, N*m/(rad/s)^beta and N*m*s/rad;
-    ``alpha > 1`` and ``0 < beta < 1`` its exponents.
+    ``alpha > 1`` and ``0 < beta < 1`` its exponents. ``boundary_layer`` φ (rad/s) replaces
+    sgn s by sat(s/φ) (the boundary-layer variant, :class:`DESMCBL`); ``None`` is Eq 25 as printed.
     """
 
     TUNABLE: ClassVar[tuple[str, ...]] = ("lam", "k1", "k2", "k3")
@@ -229,14 +260,31 @@ class DESMCParams(GainParams):
     k3: NonNegVec3 = (8.0, 0.4, 0.2)
     alpha: float = Field(1.5, gt=1.0, le=5.0)
     beta: float = Field(0.5, gt=0.0, lt=1.0)
+    boundary_layer: PosVec3 | None = None
+
+
+class DESMCBLParams(DESMCParams):
+    """:class:`DESMCParams` with the boundary layer φ (rad/s) tuned as well."""
+
+    TUNABLE: ClassVar[tuple[str, ...]] = ("lam", "k1", "k2", "k3", "boundary_layer")
+    BOUNDS: ClassVar[dict[str, tuple[float, float]]] = {**DESMCParams.BOUNDS, "boundary_layer": (1e-4, 100.0)}
+
+    boundary_layer: PosVec3 | None = (0.05, 0.05, 0.05)
+
+    @model_validator(mode="after")
+    def _has_layer(self) -> "DESMCBLParams":
+        if self.boundary_layer is None:
+            raise ValueError("the boundary-layer variant needs boundary_layer (rad/s)")
+        return self
 
 
 @njit(cache=True, nogil=True)
 def desmc_tick(par: np.ndarray, alpha: float, beta: float, M: np.ndarray, C: np.ndarray, G: np.ndarray,
                q: np.ndarray, qd: np.ndarray, q_d: np.ndarray, qd_d: np.ndarray, qdd_d: np.ndarray,
                s: np.ndarray, tau_c: np.ndarray, u: np.ndarray) -> None:
-    """Eqs 19, 22, 25, 23 for 3 joints; ``par`` (3, 5) rows = Λ, Ω, K1, K2, K3 per joint; writes
-    s (rad/s), τ_c and u (N*m) in place, with the nominal M̄, C̄ (at q, q̇) and Ḡ given."""
+    """Eqs 19, 22, 25, 23 for 3 joints; ``par`` (6, 3) rows = Λ, Ω, K1, K2, K3, φ per joint (φ > 0:
+    sgn s -> sat(s/φ), the boundary layer; φ = 0: as printed); writes s (rad/s), τ_c and u (N*m)
+    in place, with the nominal M̄, C̄ (at q, q̇) and Ḡ given."""
     qd_r = np.empty(3)
     qdd_r = np.empty(3)
     for j in range(3):
@@ -246,7 +294,11 @@ def desmc_tick(par: np.ndarray, alpha: float, beta: float, M: np.ndarray, C: np.
         qdd_r[j] = qdd_d[j] + par[1, j] * ed  # Eq 19
         s[j] = ed + par[0, j] * e  # Eq 22
         a = abs(s[j])
-        sg = 1.0 if s[j] > 0.0 else (-1.0 if s[j] < 0.0 else 0.0)
+        phi = par[5, j]
+        if phi > 0.0:
+            sg = min(max(s[j] / phi, -1.0), 1.0)
+        else:
+            sg = 1.0 if s[j] > 0.0 else (-1.0 if s[j] < 0.0 else 0.0)
         tau_c[j] = sg * (par[2, j] * a**alpha + par[3, j] * a**beta) + par[4, j] * s[j]  # Eq 25
     for i in range(3):  # Eq 23
         acc = G[i] + tau_c[i]
@@ -290,11 +342,32 @@ class DESMC(TunableController):
         if model is None:
             raise UserInputError("DE-SMC needs a nominal dynamics model (model=)")
         p = self.params
-        self._par = np.ascontiguousarray([p.lam, p.lam if p.omega is None else p.omega, p.k1, p.k2, p.k3],
+        phi = (0.0, 0.0, 0.0) if p.boundary_layer is None else p.boundary_layer
+        self._par = np.ascontiguousarray([p.lam, p.lam if p.omega is None else p.omega, p.k1, p.k2, p.k3, phi],
                                          dtype=np.float64)
         self._alpha, self._beta = float(p.alpha), float(p.beta)
         self._ws = np.empty((N_CWS, 3, 3))
         self.reset()
+
+    def stiffness(self, inertia: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """With slope k_s of τ_c in s: K = Λ k_s, B = M̄_ii Λ + k_s (u = M̄Λė + k_s(ė + Λe) + ...).
+        k_s = K3 as printed (the |s|^β sgn s term has no finite slope at s = 0 and is paid for
+        by the torque-rate cost); with a boundary layer, k_s adds the largest slope inside it,
+        (1 + β) K2 φ^(β−1) + (1 + α) K1 φ^(α−1)."""
+        p = self.params
+        lam, k3 = np.array(p.lam), np.array(p.k3)
+        ks = k3.copy()
+        if p.boundary_layer is not None:
+            phi = np.array(p.boundary_layer)
+            ks += (1 + p.beta) * np.array(p.k2) * phi ** (p.beta - 1) + (1 + p.alpha) * np.array(p.k1) * phi ** (p.alpha - 1)
+        return lam * ks, np.asarray(inertia) * lam + ks, np.zeros(3)
+
+    @classmethod
+    def tuning_bounds(cls, limits) -> list[tuple[float, float]]:
+        """Λ up to B_max / J (then M̄Λ alone uses the damping ceiling), K3 up to B_max, K1 and K2
+        up to the torque limit (N*m at |s| = 1 rad/s)."""
+        lam = [(1.0, max(2.0, float(b / j))) for b, j in zip(limits.b_max, limits.inertia)]
+        return lam + cls._box(limits.tau_max, 4) + cls._box(limits.tau_max, 4) + cls._box(limits.b_max)
 
     def reset(self) -> None:
         """DE-SMC is memoryless; clears the diagnostics."""
@@ -319,3 +392,14 @@ class DESMC(TunableController):
         self.last_s = s
         self.last_tau_c = tau_c
         return u
+
+
+class DESMCBL(DESMC):
+    """DE-SMC with a boundary layer: sgn s -> sat(s/φ) in Eq 25 (continuous τ_c; φ tuned too)."""
+
+    Params = DESMCBLParams
+
+    @classmethod
+    def tuning_bounds(cls, limits) -> list[tuple[float, float]]:
+        """:meth:`DESMC.tuning_bounds` and φ in [1e-3, 10] rad/s."""
+        return DESMC.tuning_bounds(limits) + [(1e-3, 10.0)] * 3

@@ -193,6 +193,17 @@ class AFPID(TunableController):
     def with_gains(self, v: np.ndarray) -> "AFPID":
         return AFPID(self.params.with_vector(v), model=self.model, rules=self.rules)
 
+    def stiffness(self, inertia: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The largest scheduled gains: K = Kp0 + Sp, B = Kd0 + Sd, integral Ki0 + Si."""
+        p = self.params
+        return (np.add(p.kp0, p.sp), np.add(p.kd0, p.sd), np.add(p.ki0, p.si))
+
+    @classmethod
+    def tuning_bounds(cls, limits) -> list[tuple[float, float]]:
+        """Base gains and scalings each up to their ceiling; ke in [1, 1e4] /rad, kec in [0.01, 100] s/rad."""
+        k, b, i = cls._box(limits.k_max), cls._box(limits.b_max), cls._box(limits.ki_max)
+        return k + i + b + [(1.0, 1e4)] * 3 + [(0.01, 100.0)] * 3 + k + i + b
+
     def reset(self) -> None:
         """Zero the integral torques."""
         self.z = np.zeros(3)

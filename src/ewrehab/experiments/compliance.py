@@ -6,11 +6,18 @@ with the MuJoCo plant through the robot's :class:`~ewrehab.control.loop.Complian
 (intention chain -> 2 N deadband -> admittance -> controller).
 
 Delays (Fig 16): for each intended pulse, from the subject's movement onset (the neural drive's
-onset, known in simulation) to the robot's motion onset, the first instant the joint velocity
-in the intended direction exceeds ``onset_fraction`` of that pulse's peak velocity. ``t_pos``
-averages the positive pulses, ``t_neg`` the negative ones. Eq 32:
-``lambda = 1 / ((1/2N) sum (t_pos + t_neg) / t_react)``, with ``t_react`` measured in the
-reference configuration (measured force only, PD), so lambda = 1 there by construction.
+onset, known in simulation) to the robot's motion onset. The robot need not be at rest when a
+pulse starts (the human's passive stiffness pulls it between pulses, most at the radioulnar
+joint, where it exceeds the 2 N deadband's torque 30-fold), so the onset is defined relative to
+the robot's motion at that moment: the first instant the *change* of the true joint velocity
+since the pulse onset, in the intended direction, exceeds ``onset_fraction`` of its peak.
+``t_pos`` averages the positive pulses, ``t_neg`` the negative ones. Eq 32:
+``lambda = t_react / ((t_pos + t_neg) / 2)``, both directions weighted equally as in
+``t_react = (t_pos + t_neg) / 2`` of the reference configuration (measured force only, PD), so
+the reference scored against itself is exactly 1.
+
+The wrist has no sEMG channel in the virtual subject (its muscles are torque-only), so its fused
+input is the measured force and a lambda would be 1 by construction: Table 3 has no wrist row.
 
 sEMG force models are calibrated per session on an isometric trial (robot held at the start
 pose) of the same subject, before the active training.
@@ -25,16 +32,18 @@ import numpy as np
 
 from ..control.admittance import AdmittanceFilter, AdmittanceParams, VariableDampingParams
 from ..control.loop import CompliantLoop, TrajectorySource
-from ..plant.dynamics import PlantParams
+from ..plant.dynamics import PlantParams, realistic_params
 from ..plant.mujoco_arm import ArmPlant
 from ..control.types import JOINTS
 from ..fusion.chain import JOINT_CHANNELS, ChainConfig, robot_chain
 from ..sensing.emg_force import QuadraticForceModel
 from ..subject.protocol import ProtocolConfig
-from ..subject.virtual import VirtualSubject
+from ..subject.virtual import SubjectParams, VirtualSubject
 from .session import SessionLog, run_session
 
 PAPER_TABLE3 = {"PD": (1.23, 0.78, 1.62), "AF-PID": (1.28, 0.45, 1.56), "DE-SMC": (1.39, 0.34, 1.77)}
+#: Joints with an sEMG channel, the only ones whose lambda measures the fusion.
+LAMBDA_JOINTS = ("elbow", "radioulnar")
 Q0 = np.radians([-62.5, 0.0, 0.0])
 TARE_TICKS = 1000  # 1 s of the subject's 2 s lead-in rest, robot holding Q0
 
@@ -46,8 +55,9 @@ def subject_stepper(subject: VirtualSubject) -> Callable[[np.ndarray], tuple[np.
     return subject.step_arrays
 
 
-def _new_subject(seed: int, joint: str, cycles: int, fs_hz: float) -> VirtualSubject:
-    subj = VirtualSubject(seed=seed, protocol=ProtocolConfig(mode="active_training", joint=joint))
+def _new_subject(seed: int, joint: str, cycles: int, fs_hz: float, emd_s: float | None = None) -> VirtualSubject:
+    params = None if emd_s is None else SubjectParams.draw(seed, emd_s=emd_s)
+    subj = VirtualSubject(seed=seed, params=params, protocol=ProtocolConfig(mode="active_training", joint=joint))
     subj.start(fs_hz=fs_hz, closed_loop=True)
     return subj
 
@@ -58,10 +68,10 @@ def session_ticks(subject: VirtualSubject, cycles: int) -> int:
 
 
 def calibrate_models(seed: int, joint: str, plant: ArmPlant, controller, cycles: int,
-                     chain_config: ChainConfig) -> dict[str, QuadraticForceModel]:
+                     chain_config: ChainConfig, emd_s: float | None = None) -> dict[str, QuadraticForceModel]:
     """Isometric calibration: the robot holds the start pose; fit RMS -> measured force per muscle."""
     fs = 1.0 / plant.dt
-    subj = _new_subject(seed + 1000, joint, cycles, fs)
+    subj = _new_subject(seed + 1000, joint, cycles, fs, emd_s)
     n = session_ticks(subj, cycles)
     hold = np.repeat(Q0[None, :], n, axis=0)
     chain = robot_chain(chain_config.model_copy(update={"gain": 1.0}), plant.params.geometry)
@@ -90,22 +100,30 @@ class DelayResult:
     log: SessionLog | None = None
 
     def ratio(self, t_react_s: float) -> float:
-        """Eq 32's (1/2N) sum (t_pos + t_neg) / t_react over the cycles."""
-        return float(np.mean([d for _, d in self.per_cycle]) / t_react_s)
+        """Eq 32's ((t_pos + t_neg) / 2) / t_react: each direction's mean delay weighted by 1/2
+        whatever the number of cycles found in it, as in t_react."""
+        return float(0.5 * (self.t_pos_s + self.t_neg_s) / t_react_s)
+
+    @property
+    def t_react_s(self) -> float:
+        """This configuration's (t_pos + t_neg) / 2, s: t_react when it is the reference."""
+        return 0.5 * (self.t_pos_s + self.t_neg_s)
 
 
 def motion_delays(log: SessionLog, joint: int, cycles: list[tuple[float, float, int]], fs_hz: float,
                   onset_fraction: float = 0.2) -> list[tuple[int, float]]:
-    """(direction, delay s) per intended pulse: drive onset -> robot velocity onset."""
+    """(direction, delay s) per intended pulse: drive onset -> the instant the true joint
+    velocity's change since the onset, in the intended direction, first exceeds
+    ``onset_fraction`` of its peak (motion relative to the robot's motion at the onset)."""
     out = []
     qd = log.qd[:, joint]
     for onset, offset, d in cycles:
         i0, i1 = int(onset * fs_hz), int((offset + 0.5) * fs_hz)
         if i1 > len(qd):  # a pulse the session did not follow to its end
             continue
-        v = d * qd[i0:i1]
+        v = d * (qd[i0:i1] - qd[i0])
         thr = onset_fraction * v.max()
-        if thr <= 0 or v[0] >= thr:  # no motion, or still moving from before: no clean onset
+        if thr <= 0:  # the pulse did not move the robot
             continue
         out.append((d, int(np.argmax(v >= thr)) / fs_hz))
     return out
@@ -127,11 +145,12 @@ ADMITTANCE = AdmittanceParams(m_a=(0.2, 0.05, 0.05), b_a=(2.0, 0.8, 0.5))
 
 def run_configuration(seed: int, joint: str, plant: ArmPlant, controller, chain_config: ChainConfig,
                       models: dict[str, QuadraticForceModel], cycles: int,
-                      admittance: AdmittanceParams = ADMITTANCE, keep_log: bool = False) -> DelayResult:
+                      admittance: AdmittanceParams = ADMITTANCE, keep_log: bool = False,
+                      emd_s: float | None = None) -> DelayResult:
     """One active-training session of ``joint``; delays and peak jerk of that joint."""
     fs = 1.0 / plant.dt
     j = JOINTS.index(joint)
-    subj = _new_subject(seed, joint, cycles, fs)
+    subj = _new_subject(seed, joint, cycles, fs, emd_s)
     n = session_ticks(subj, cycles)
     chain = robot_chain(chain_config, plant.params.geometry, models.get("biceps"), models.get("supinator"),
                         models.get("pronator"))
@@ -145,46 +164,103 @@ def run_configuration(seed: int, joint: str, plant: ArmPlant, controller, chain_
                        per, peak_jerk(log, j, fs), log if keep_log else None)
 
 
+def _mean_sd(x: list[float]) -> tuple[float, float]:
+    a = np.asarray(x, dtype=float)
+    return float(np.mean(a)), (float(np.std(a, ddof=1)) if a.size > 1 else 0.0)
+
+
 @dataclass
 class ComplianceResult:
-    """Table 3, t_react per joint, and the variable-damping comparison."""
+    """Table 3 (mean and SD of lambda over subject seeds), t_react per joint, the variable-damping
+    comparison, and lambda against the simulated EMD and the fusion gain (elbow, PD)."""
 
     table3: list[dict]
     t_react_ms: dict[str, float]
     variable_damping: list[dict]
     gain: float
     cycles: int
+    seeds: tuple[int, ...]
+    sweep: list[dict] = field(default_factory=list)
     logs: dict[str, SessionLog] = field(default_factory=dict)
 
 
-def run_compliance(controllers: dict, reference_controller, seed: int = 0, quick: bool = False, gain: float = 0.4,
-                   plant_params: PlantParams | None = None,
-                   progress: Callable[[str], None] | None = None) -> ComplianceResult:
-    """Table 3 for ``controllers`` (name -> controller, tuned) with the fused input, against the
-    reference configuration (measured force only, ``reference_controller`` = PD)."""
-    cycles = 4 if quick else 10
+def lambda_sweep(controller, seed: int, cycles: int, emds_s: tuple[float, ...], gains: tuple[float, ...],
+                 plant_params: PlantParams, joint: str = "elbow") -> list[dict]:
+    """lambda of ``controller`` on ``joint`` for each simulated EMD (s) and fusion gain K, each
+    against its own reference (measured force only, same controller and subject)."""
     base = ChainConfig(min_duration_ms=20.0)
-    table3, vd_rows, t_react_ms, logs = [], [], {}, {}
+    rows = []
+    for emd in emds_s:
+        plant = ArmPlant(plant_params, seed=seed)
+        models = calibrate_models(seed, joint, plant, controller, cycles, base, emd)
+        ref = run_configuration(seed, joint, plant, controller, base.model_copy(update={"gain": 1.0}), {}, cycles,
+                                emd_s=emd)
+        for k in gains:
+            r = run_configuration(seed, joint, plant, controller, base.model_copy(update={"gain": k}), models, cycles,
+                                  emd_s=emd)
+            rows.append({"joint": joint, "emd_ms": 1e3 * emd, "gain": k, "lambda": 1.0 / r.ratio(ref.t_react_s),
+                         "t_pos_ms": 1e3 * r.t_pos_s, "t_neg_ms": 1e3 * r.t_neg_s})
+    return rows
+
+
+def run_compliance(controllers: dict, reference_controller, seed: int = 0, quick: bool = False, gain: float = 0.4,
+                   plant_params: PlantParams | None = None, n_seeds: int = 2,
+                   progress: Callable[[str], None] | None = None,
+                   advance: Callable[[float], None] | None = None) -> ComplianceResult:
+    """Table 3 for ``controllers`` (name -> controller, tuned) with the fused input, against the
+    reference configuration (measured force only, ``reference_controller`` = PD), on the joints
+    with an sEMG channel, over ``n_seeds`` subjects; then :func:`lambda_sweep` at the elbow."""
+    cycles = 4 if quick else 10
+    seeds = tuple(seed + k for k in range(1 if quick else n_seeds))
+    params = plant_params or realistic_params()
+    base = ChainConfig(min_duration_ms=20.0)
     vd = ADMITTANCE.model_copy(update={"variable_damping": VariableDampingParams()})
-    for joint in JOINTS:
-        plant = ArmPlant(plant_params or PlantParams(), seed=seed)
-        models = calibrate_models(seed, joint, plant, reference_controller, cycles, base)
-        ref = run_configuration(seed, joint, plant, reference_controller, base.model_copy(update={"gain": 1.0}), {}, cycles)
-        t_react = 0.5 * (ref.t_pos_s + ref.t_neg_s)
-        t_react_ms[joint] = 1e3 * t_react
-        fused_cfg = base.model_copy(update={"gain": gain})
-        for name, ctl in controllers.items():
-            r = run_configuration(seed, joint, plant, ctl, fused_cfg, models, cycles, keep_log=(name == "DE-SMC"))
-            if r.log is not None:
-                logs[joint] = r.log
-            table3.append({"controller": name, "joint": joint, "lambda": 1.0 / r.ratio(t_react),
-                           "t_pos_ms": 1e3 * r.t_pos_s, "t_neg_ms": 1e3 * r.t_neg_s, "peak_jerk_rad_s3": r.peak_jerk})
-            if name == "DE-SMC":
-                v = run_configuration(seed, joint, plant, ctl, fused_cfg, models, cycles, admittance=vd)
-                vd_rows.append({"joint": joint, "damping": "constant", "lambda": 1.0 / r.ratio(t_react),
-                                "peak_jerk_rad_s3": r.peak_jerk})
-                vd_rows.append({"joint": joint, "damping": "variable", "lambda": 1.0 / v.ratio(t_react),
-                                "peak_jerk_rad_s3": v.peak_jerk})
-        if progress:
-            progress(f"compliance {joint}")
-    return ComplianceResult(table3, t_react_ms, vd_rows, gain, cycles, logs)
+    fused_cfg = base.model_copy(update={"gain": gain})
+    lam: dict[tuple[str, str], list[float]] = {}
+    delays: dict[tuple[str, str], list[tuple[float, float]]] = {}
+    vdl: dict[tuple[str, str], list[tuple[float, float]]] = {}
+    react: dict[str, list[float]] = {}
+    logs = {}
+    emds = (0.03, 0.06) if quick else (0.0, 0.04, 0.08)
+    gains = (0.4,) if quick else (0.2, 0.4, 0.7)
+    sessions = len(seeds) * len(LAMBDA_JOINTS) * (3 + len(controllers)) + len(emds) * (2 + len(gains))
+    for s in seeds:
+        for joint in LAMBDA_JOINTS:
+            plant = ArmPlant(params, seed=s)
+            models = calibrate_models(s, joint, plant, reference_controller, cycles, base)
+            ref = run_configuration(s, joint, plant, reference_controller, base.model_copy(update={"gain": 1.0}), {},
+                                    cycles)
+            react.setdefault(joint, []).append(1e3 * ref.t_react_s)
+            for name, ctl in controllers.items():
+                r = run_configuration(s, joint, plant, ctl, fused_cfg, models, cycles,
+                                      keep_log=(name == "DE-SMC" and s == seeds[0]))
+                if r.log is not None:
+                    logs[joint] = r.log
+                lam.setdefault((name, joint), []).append(1.0 / r.ratio(ref.t_react_s))
+                delays.setdefault((name, joint), []).append((1e3 * r.t_pos_s, 1e3 * r.t_neg_s))
+                if name == "DE-SMC":
+                    v = run_configuration(s, joint, plant, ctl, fused_cfg, models, cycles, admittance=vd)
+                    for kind, res in (("constant", r), ("variable", v)):
+                        vdl.setdefault((joint, kind), []).append((1.0 / res.ratio(ref.t_react_s), res.peak_jerk))
+            if progress:
+                progress(f"compliance {joint}, subject seed {s}")
+            if advance:
+                advance((3 + len(controllers)) / sessions)
+    table3 = []
+    for (name, joint), v in lam.items():
+        m, sd = _mean_sd(v)
+        d = np.asarray(delays[(name, joint)])
+        table3.append({"controller": name, "joint": joint, "lambda": m, "lambda_sd": sd,
+                       "t_pos_ms": float(d[:, 0].mean()), "t_neg_ms": float(d[:, 1].mean())})
+    vd_rows = []
+    for (joint, kind), v in vdl.items():
+        a = np.asarray(v)
+        vd_rows.append({"joint": joint, "damping": kind, "lambda": float(a[:, 0].mean()),
+                        "peak_jerk_rad_s3": float(a[:, 1].mean())})
+    sweep = lambda_sweep(controllers.get("PD", reference_controller), seed, cycles, emds, gains, params)
+    if progress:
+        progress("lambda against EMD and fusion gain")
+    if advance:
+        advance(len(emds) * (2 + len(gains)) / sessions)
+    return ComplianceResult(table3, {j: float(np.mean(v)) for j, v in react.items()}, vd_rows, gain, cycles, seeds,
+                            sweep, logs)

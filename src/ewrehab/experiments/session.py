@@ -11,7 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..control.loop import CompliantLoop
-from ..plant.mujoco_arm import O_CUFF, O_F, O_Q, O_QD, O_TAU
+from ..plant.mujoco_arm import O_CUFF, O_F, O_Q, O_QD, O_QDT, O_QT, O_TAU
 from ..control.types import JointState, Reference
 
 # subject(qd) -> (emg (k,) V, muscle torque (3,) N*m, intended direction of the current pulse)
@@ -20,11 +20,17 @@ SubjectStep = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray, int]]
 
 @dataclass
 class SessionLog:
-    """Per-tick record (n rows): SI units, joint order (elbow, wrist, radioulnar)."""
+    """Per-tick record (n rows): SI units, joint order (elbow, wrist, radioulnar). ``q``, ``qd``
+    are the robot's true state (the simulator's), ``q_meas``, ``qd_meas`` what the controller
+    saw (encoders, velocity estimate); ``tau_cmd`` the controller's command, ``tau_motor`` the
+    torque that acted (after the drive)."""
 
     t: np.ndarray
     q: np.ndarray
     qd: np.ndarray
+    q_meas: np.ndarray
+    qd_meas: np.ndarray
+    tau_cmd: np.ndarray
     q_ref: np.ndarray
     qd_ref: np.ndarray
     tau_motor: np.ndarray
@@ -51,6 +57,7 @@ def run_session(loop: CompliantLoop, plant, n_ticks: int, q0: np.ndarray, n_emg:
     # the plant's output buffer (rows O_Q .. O_TAU), overwritten by every step: read before stepping
     out = plant.step_fast(np.zeros(3), np.zeros(3))
     q, qd, f_sensor, cuff, applied = out[O_Q], out[O_QD], out[O_F], out[O_CUFF], out[O_TAU]
+    q_true, qd_true = out[O_QT], out[O_QDT]
     if tare_ticks > 0:
         hold = Reference(np.asarray(q0, dtype=np.float64), np.zeros(3), np.zeros(3))
         rest = {"emg": np.zeros((tare_ticks, n_emg)), "f": np.zeros((tare_ticks, 3)), "q": np.zeros((tare_ticks, 3))}
@@ -60,8 +67,9 @@ def run_session(loop: CompliantLoop, plant, n_ticks: int, q0: np.ndarray, n_emg:
             plant.step_fast(loop.controller.update(JointState(q.copy(), qd.copy()), hold, dt), tau_mus)
         loop.tare(rest["emg"] if subject is not None else None, rest["f"], rest["q"])
         loop.reset(q.copy())
-    rows = {k: np.zeros((n_ticks, 3)) for k in ("q", "qd", "q_ref", "qd_ref", "tau_motor", "tau_h", "fused_n",
-                                                  "measured_n", "tau_cuff", "tau_muscle")}
+    rows = {k: np.zeros((n_ticks, 3)) for k in ("q", "qd", "q_meas", "qd_meas", "tau_cmd", "q_ref", "qd_ref",
+                                                  "tau_motor", "tau_h", "fused_n", "measured_n", "tau_cuff",
+                                                  "tau_muscle")}
     intent = np.zeros(n_ticks, dtype=np.int64)
     emg_log = np.zeros((n_ticks, n_emg))
     zeros_emg = np.zeros(n_emg)
@@ -72,8 +80,10 @@ def run_session(loop: CompliantLoop, plant, n_ticks: int, q0: np.ndarray, n_emg:
             emg_log[i] = emg
         else:
             emg = zeros_emg
-        rows["q"][i], rows["qd"][i] = q, qd
-        tau = loop.tick(emg, f_sensor, rows["q"][i], rows["qd"][i], dt)
+        rows["q"][i], rows["qd"][i] = q_true, qd_true
+        rows["q_meas"][i], rows["qd_meas"][i] = q, qd
+        tau = loop.tick(emg, f_sensor, rows["q_meas"][i], rows["qd_meas"][i], dt)
+        rows["tau_cmd"][i] = tau
         dist = None if disturbance is None else disturbance[i]
         rows["q_ref"][i], rows["qd_ref"][i] = loop.ref.q, loop.ref.qd
         rows["tau_h"][i], rows["fused_n"][i], rows["measured_n"][i] = loop.tau_h, loop.fused, loop.measured

@@ -22,6 +22,7 @@ from ..errors import UserInputError
 from ..joints import JOINTS
 from ..validated import ValidatedModel
 from ..sensing.force_torque import HandleGeometry
+from .hardware import HardwareParams
 
 HANDLE_RADIUS_M, HANDLE_LENGTH_M = 0.015, 0.10  # handle inertia: solid cylinder along sensor Z
 
@@ -78,6 +79,7 @@ class PlantParams(ValidatedModel):
     torque command; ``armature = gear_ratio**2 * rotor_inertia_kgm2`` is the reflected rotor
     inertia. ``geometry`` places the platform (``h_m``), the sensor and handle (θ, n, m, handle
     mass) and gravity; its default mounts the sensor at θ = π/4 so that T(q) is regular at γ = 0.
+    ``hardware`` adds encoders, actuation delay, drive and sensor drift (:func:`realistic_params`).
     """
 
     fs_hz: float = Field(1000.0, ge=50.0, le=20000.0)
@@ -105,6 +107,8 @@ class PlantParams(ValidatedModel):
     sensor_noise_n: float = Field(0.0, ge=0.0, le=100.0)
     sensor_bias_n: Vec3 = (0.0, 0.0, 0.0)
     sensor_resolution_n: float = Field(0.0, ge=0.0, le=100.0)
+    #: sensor and actuator imperfections (encoders, actuation delay, drive, sensor drift); None: ideal
+    hardware: HardwareParams | None = None
 
     @field_validator("joint_range_deg")
     @classmethod
@@ -133,6 +137,14 @@ class PlantParams(ValidatedModel):
     def joint_range_rad(self) -> np.ndarray:
         """(3, 2) mechanical limits, rad."""
         return np.deg2rad(np.asarray(self.joint_range_deg, dtype=float))
+
+
+def realistic_params(**overrides: Any) -> PlantParams:
+    """The default plant with the hardware imperfections on (the experiments' default): the
+    drive and encoders of :class:`HardwareParams` and the force sensor of the virtual subject
+    (0.05 N noise, 0.02 N resolution). ``overrides`` replace any field."""
+    return PlantParams(**{"sensor_noise_n": 0.05, "sensor_resolution_n": 0.02, "hardware": HardwareParams(),
+                          **overrides})
 
 
 # --- the MuJoCo model --------------------------------------------------------------------------
@@ -472,34 +484,78 @@ def true_model(params: PlantParams | None = None) -> ArmDynamics:
     return ArmDynamics(params)
 
 
+#: Pose at which ``nominal_model(mode="lumped")`` sets the lumped errors: elbow at -62.5 deg
+#: (the middle of the tracking range), wrist and forearm neutral, rad.
+Q_LUMPED = np.array([math.radians(-62.5), 0.0, 0.0])
+
+
+def _lumped_scale(params: PlantParams, error: float, seed: int, q_ref: np.ndarray) -> np.ndarray:
+    """Factors that put each joint's inertia M_ii(q_ref) and the elbow and wrist gravity
+    torques G_i(q_ref) off by exactly +-error (signs from ``default_rng(seed)``).
+
+    One factor f per link level (all inertial parameters of its links) and one per armature:
+    M and G are linear in them, so f_1 = f_2 sets the wrist gravity, f_0 then the elbow
+    gravity, and the armatures the three inertias. The radioulnar gravity torque (0.007 N*m,
+    from the handle's offset) follows the distal levels' factor.
+    """
+    signs = np.random.default_rng(seed).choice([-1.0, 1.0], 5)
+    n = len(ArmDynamics.parameter_names)
+    one = ArmDynamics(params)
+    M1, G1 = np.diag(one.mass(q_ref)), one.gravity(q_ref)
+    level = np.repeat(_LINK_LEVEL, 7)
+
+    def part(k: int) -> tuple[np.ndarray, np.ndarray]:  # level k's share of diag M and G (linearity)
+        sc = np.ones(n)
+        sc[: level.size][level == k] = 2.0
+        d = ArmDynamics(params, sc)
+        return np.diag(d.mass(q_ref)) - M1, d.gravity(q_ref) - G1
+
+    (m0, g0), (m1, g1), (m2, g2) = part(0), part(1), part(2)
+    arm = params.armature_kgm2
+    f12 = 1.0 + error * signs[3]
+    f0 = ((1.0 + error * signs[4]) * G1[0] - f12 * (g1[0] + g2[0])) / g0[0]
+    m_links = f0 * m0 + f12 * (m1 + m2)
+    arm_new = (1.0 + error * signs[:3]) * M1 - m_links
+    if f0 <= 0 or np.any(arm_new <= 0):
+        raise UserInputError(f"error {error} is too large for lumped model errors on this plant")
+    sc = np.where(level == 0, f0, f12)
+    return np.concatenate([sc, arm_new / arm])
+
+
 def nominal_model(
     error: float = 0.2,
     seed: int | None = 0,
     params: PlantParams | None = None,
-    mode: Literal["random", "scale"] = "random",
+    mode: Literal["random", "scale", "lumped"] = "random",
+    q_ref: np.ndarray | None = None,
 ) -> ArmDynamics:
     """The controller's model: every inertial parameter of :func:`true_model` scaled.
 
     ``mode="random"``: each factor drawn independently, uniform in [1 - error, 1 + error], from
-    ``numpy.random.default_rng(seed)`` (order of ``ArmDynamics.parameter_names``).
+    ``numpy.random.default_rng(seed)`` (order of ``ArmDynamics.parameter_names``); the lumped
+    quantities then err by much less than ``error`` (the factors average out).
     ``mode="scale"``: every factor is 1 + error (error may be negative), so M, C and G are all
     exactly (1 + error) times the truth.
+    ``mode="lumped"``: each joint's inertia and the elbow and wrist gravity torques at ``q_ref``
+    (default :data:`Q_LUMPED`) are off by exactly +-error, signs drawn from ``seed``.
     """
     if not (isinstance(error, (int, float)) and math.isfinite(error)):
         raise UserInputError(f"error must be a finite number, got {error!r}")
     n = len(ArmDynamics.parameter_names)
-    if mode == "random":
+    p = PlantParams() if params is None else params
+    if mode in ("random", "lumped"):
         if not 0.0 <= error < 1.0:
-            raise UserInputError(f"error must lie in [0, 1) for mode='random', got {error}")
+            raise UserInputError(f"error must lie in [0, 1) for mode={mode!r}, got {error}")
         if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
             raise UserInputError(f"seed must be a non-negative integer, got {seed!r}")
-        scale = 1.0 + np.random.default_rng(seed).uniform(-error, error, n)
+        if mode == "random":
+            scale = 1.0 + np.random.default_rng(seed).uniform(-error, error, n)
+        else:
+            scale = _lumped_scale(p, error, int(seed), Q_LUMPED if q_ref is None else _vec3_in(q_ref, "q_ref"))
     elif mode == "scale":
         if not -1.0 < error <= 10.0:
             raise UserInputError(f"error must lie in (-1, 10] for mode='scale', got {error}")
         scale = np.full(n, 1.0 + error)
     else:
-        raise UserInputError(f"mode must be 'random' or 'scale', got {mode!r}")
+        raise UserInputError(f"mode must be 'random', 'scale' or 'lumped', got {mode!r}")
     return ArmDynamics(params, scale)
-
-

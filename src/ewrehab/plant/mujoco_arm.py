@@ -25,11 +25,12 @@ from numba import njit
 from ..errors import UserInputError
 from ..joints import JOINTS, JointState
 from ..sensing.force_torque import pack_params, pose_into
+from . import hardware as hw
 from .dynamics import (ArmDynamics, LinkParams, PlantParams, _handle_link, _sensor_pose, _vec3_in, nominal_model,
                        true_model)
 
 __all__ = ["MODEL_PATH", "PlantOutput", "ArmPlant", "build_mjmodel", "sensor_reading_into",
-           "O_Q", "O_QD", "O_QH", "O_QDH", "O_CUFF", "O_F", "O_TAU"]
+           "O_Q", "O_QD", "O_QH", "O_QDH", "O_CUFF", "O_F", "O_TAU", "O_QT", "O_QDT", "N_OUT"]
 
 #: The packaged MJCF (structure; every number is overwritten from :class:`PlantParams`).
 MODEL_PATH = Path(__file__).with_name("models") / "ewrehab_arm.xml"
@@ -124,8 +125,10 @@ def build_mjmodel(params: PlantParams | None = None, *, rigid: bool = False) -> 
 # force_torque parameter vector (h, n, m, theta, bias (3), handle weight (3)).
 S_K, S_B, S_SIGMA, S_RES, S_FT = 0, 3, 6, 7, 8
 N_SPAR = S_FT + 10
-# Rows of the (7, 3) output block: q, qd, q_human, qd_human, tau_cuff, f_sensor, tau_motor_applied.
-O_Q, O_QD, O_QH, O_QDH, O_CUFF, O_F, O_TAU = range(7)
+# Rows of the (N_OUT, 3) output block: q, qd (as the encoders and the drive report them), q_human,
+# qd_human, tau_cuff, f_sensor, tau_motor_applied; then the robot's true q and qd (the simulator's).
+O_Q, O_QD, O_QH, O_QDH, O_CUFF, O_F, O_TAU, O_QT, O_QDT = range(9)
+N_OUT = 9
 _LSTSQ_RCOND = 3 * np.finfo(np.float64).eps  # numpy's default for a 3x3 system
 _SINGULAR_REL = 1e-10
 
@@ -196,13 +199,16 @@ def _outputs_tick(
     spar: np.ndarray, qpos: np.ndarray, qvel: np.ndarray, noise: np.ndarray, i: int, ws: np.ndarray, out: np.ndarray
 ) -> bool:
     """Joint states, cuff torque k dq + b dqd (dq = q_human - q_robot) and the sensor reading
-    (noise row ``noise[i]``) into ``out`` (rows ``O_*``). False if the state is not finite."""
+    (noise row ``noise[i]``) into ``out`` (rows ``O_*``; O_Q, O_QD and O_QT, O_QDT both the true
+    state). False if the state is not finite."""
     for j in range(6):
         if not (math.isfinite(qpos[j]) and math.isfinite(qvel[j])):
             return False
     for j in range(3):
         out[O_Q, j] = qpos[j]
         out[O_QD, j] = qvel[j]
+        out[O_QT, j] = qpos[j]
+        out[O_QDT, j] = qvel[j]
         out[O_QH, j] = qpos[3 + j]
         out[O_QDH, j] = qvel[3 + j]
         out[O_CUFF, j] = spar[S_K + j] * (qpos[3 + j] - qpos[j]) + spar[S_B + j] * (qvel[3 + j] - qvel[j])
@@ -228,6 +234,8 @@ class PlantOutput:
     tau_cuff: np.ndarray
     f_sensor: np.ndarray
     tau_motor_applied: np.ndarray
+    q_true: np.ndarray
+    qd_true: np.ndarray
 
 
 _NOISE_BLOCK = 4096
@@ -269,8 +277,17 @@ class ArmPlant:
         # views of MjData (their memory is fixed for the data's lifetime)
         d = self.data
         self._qpos, self._qvel, self._ctrl, self._qfrc = d.qpos, d.qvel, d.ctrl, d.qfrc_applied
-        self._out = np.zeros((7, 3))
+        self._out = np.zeros((N_OUT, 3))
         self._ws = np.zeros((7, 3))
+        self._bias = self._spar[S_FT + 4 : S_FT + 7]  # a view: the drift moves it
+        self._bias0 = self._bias.copy()
+        self._hw = p.hardware
+        if self._hw is not None:
+            self._hp = hw.pack_hardware(self._hw, self.dt)
+            self._hs = hw.new_state(self._hw)
+            self._tau_hw = np.zeros(3)
+            self._drifting = self._hp[hw.H_DRIFT] > 0.0
+            self._drift = np.zeros((_NOISE_BLOCK, 3))
         self._zero3 = np.zeros(3)
         self._noise = np.zeros((_NOISE_BLOCK, 3))
         self._true: ArmDynamics | None = None
@@ -294,6 +311,12 @@ class ArmPlant:
         self._noise_i = _NOISE_BLOCK
         self._tick = 0
         self._out[:] = 0.0
+        self._bias[:] = self._bias0
+        if self._hw is not None:
+            hw.reset_state(self._hp, self._hs, q)
+            # the bias drift has its own stream, so the sensor noise is that of the ideal plant
+            self._drift_rng = np.random.Generator(np.random.PCG64([self.seed, 1]))
+            self._drift_i = _NOISE_BLOCK
         return self.observe()
 
     @property
@@ -318,11 +341,34 @@ class ArmPlant:
     def _diverged(self) -> None:
         raise FloatingPointError(f"plant state is not finite at t = {self.t:.4f} s (simulation diverged)")
 
-    def _emit(self) -> PlantOutput:
-        if not _outputs_tick(self._spar, self._qpos, self._qvel, self._noise, self._noise_row(), self._ws, self._out):
+    def _drift_row(self) -> np.ndarray:
+        """This tick's step of the sensor bias's random walk (3,) N (zeros without drift); the
+        sensor reading at the end of the tick sees it."""
+        if not self._drifting:
+            return self._zero3
+        if self._drift_i == _NOISE_BLOCK:
+            self._drift_rng.standard_normal(out=self._drift)
+            self._drift *= self._hp[hw.H_DRIFT]
+            self._drift_i = 0
+        i = self._drift_i
+        self._drift_i = i + 1
+        return self._drift[i]
+
+    def _read(self, i: int, advance: bool) -> None:
+        """Outputs of the current state into the buffer (noise row i); the encoders when ``advance``
+        is False re-read without updating the velocity estimate."""
+        if not _outputs_tick(self._spar, self._qpos, self._qvel, self._noise, i, self._ws, self._out):
             self._diverged()
-        b = self._out.copy()
-        return PlantOutput(self._tick * self.dt, b[0], b[1], b[2], b[3], b[4], b[5], b[6])
+        if self._hw is not None:
+            o = self._out
+            hw.encoder_tick(self._hp, self._hs, o[O_QT], o[O_QDT], self.dt, advance, o[O_Q], o[O_QD])
+
+    def _emit(self) -> PlantOutput:
+        self._read(self._noise_row(), False)
+        return self._output(self._out.copy())
+
+    def _output(self, b: np.ndarray) -> PlantOutput:
+        return PlantOutput(self._tick * self.dt, *b)
 
     def observe(self) -> PlantOutput:
         """The outputs at the current state without stepping (draws sensor noise)."""
@@ -330,13 +376,12 @@ class ArmPlant:
 
     def step(self, tau_motor: np.ndarray, tau_muscle: np.ndarray, tau_dist: np.ndarray | None = None) -> PlantOutput:
         """Advance one control tick with the inputs held (N*m, (3,) each); see the class doc."""
-        b = self.step_fast(tau_motor, tau_muscle, tau_dist).copy()
-        return PlantOutput(self._tick * self.dt, b[0], b[1], b[2], b[3], b[4], b[5], b[6])
+        return self._output(self.step_fast(tau_motor, tau_muscle, tau_dist).copy())
 
     def step_fast(self, tau_motor: np.ndarray, tau_muscle: np.ndarray, tau_dist: np.ndarray | None = None) -> np.ndarray:
-        """:meth:`step` without building a :class:`PlantOutput`: returns the plant's own (7, 3)
-        output buffer, rows ``O_Q, O_QD, O_QH, O_QDH, O_CUFF, O_F, O_TAU`` = the PlantOutput
-        fields q .. tau_motor_applied (time: :attr:`t`). The same array every call, overwritten
+        """:meth:`step` without building a :class:`PlantOutput`: returns the plant's own (N_OUT, 3)
+        output buffer, rows ``O_Q, O_QD, O_QH, O_QDH, O_CUFF, O_F, O_TAU, O_QT, O_QDT`` = the
+        PlantOutput fields q .. qd_true (time: :attr:`t`). The same array every call, overwritten
         by the next step, step_fast, observe or reset: copy what you keep, never write to it."""
         tm = tau_motor if type(tau_motor) is np.ndarray else np.asarray(tau_motor, dtype=np.float64)
         tu = tau_muscle if type(tau_muscle) is np.ndarray else np.asarray(tau_muscle, dtype=np.float64)
@@ -346,13 +391,15 @@ class ArmPlant:
             td = tau_dist if type(tau_dist) is np.ndarray else np.asarray(tau_dist, dtype=np.float64)
         if tm.shape != (3,) or tu.shape != (3,) or td.shape != (3,):
             raise UserInputError("tau_motor, tau_muscle and tau_dist must have shape (3,)")
+        if self._hw is not None:
+            if not hw.drive_tick(self._hp, self._hs, self._lim, tm, tu, td, self._tau_hw, self._bias, self._drift_row()):
+                raise UserInputError("tau_motor, tau_muscle and tau_dist must be finite")
+            tm = self._tau_hw
         if not _inputs_tick(tm, tu, td, self._lim, self._ctrl, self._qfrc, self._out):
             raise UserInputError("tau_motor, tau_muscle and tau_dist must be finite")
         mujoco.mj_step(self.model, self.data, self._nsub)
         self._tick += 1
-        i = self._noise_row() if self._noisy else 0
-        if not _outputs_tick(self._spar, self._qpos, self._qvel, self._noise, i, self._ws, self._out):
-            self._diverged()
+        self._read(self._noise_row() if self._noisy else 0, True)
         return self._out
 
     # -- sensor and models -------------------------------------------------------------------
@@ -373,7 +420,8 @@ class ArmPlant:
         return self._true
 
     def nominal_model(
-        self, error: float = 0.2, seed: int | None = 0, mode: Literal["random", "scale"] = "random"
+        self, error: float = 0.2, seed: int | None = 0, mode: Literal["random", "scale", "lumped"] = "random",
+        q_ref: np.ndarray | None = None,
     ) -> ArmDynamics:
         """The controller's model with parametric error, see :func:`nominal_model`."""
-        return nominal_model(error, seed, self.params, mode)
+        return nominal_model(error, seed, self.params, mode, q_ref)

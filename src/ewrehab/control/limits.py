@@ -1,0 +1,69 @@
+"""Physical bounds shared by every inner-loop controller, derived from the control period and
+the loop's dead time (actuation delay, sampling, drive and velocity filter).
+
+A linear controller acting on a joint of inertia J is a stiffness K and a damping B around
+its reference. A PD designed at natural frequency ω_n with ζ = 1 (K = J ω_n², B = 2 J ω_n)
+crosses over at ω_c = √(2 + √5) ω_n ≈ 2.06 ω_n with a phase lead of atan(2 √(2 + √5)) ≈ 76.3°;
+a dead time T costs ω_c T of it. Asking for ``phase_margin_deg`` left gives the ceiling
+
+    ω_n,max = (76.3° − PM) / (2.06 T),  K_max = J ω_n,max²,  B_max = 2 J ω_n,max,
+
+per joint with J the nominal model's inertia at the reference pose (what a designer knows).
+Every controller's linearised stiffness and damping (``TunableController.stiffness``) must
+stay below them, and its integral gain below ``ki_max = K_max ω_n,max / 4`` (a zero a decade
+below crossover: at most 7° of the margin). Torque and torque-rate limits are the plant's.
+See docs/control.md, "A fair comparison".
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..plant.dynamics import PlantParams
+from .types import DynamicsModel
+
+_X = 2.0 + math.sqrt(5.0)  # (omega_c / omega_n)^2 of a zeta = 1 PD on an inertia
+PD_LEAD_RAD = math.atan(2.0 * math.sqrt(_X))
+CROSSOVER_RATIO = math.sqrt(_X)
+
+
+@dataclass(frozen=True)
+class LoopLimits:
+    """Per-joint bounds (elbow, wrist, radioulnar), SI: ``inertia`` kg*m^2 (nominal), ``omega_n``
+    rad/s, ``k_max`` N*m/rad, ``b_max`` N*m*s/rad, ``ki_max`` N*m/(rad*s), ``tau_max`` N*m,
+    ``rate_max`` N*m/s (inf: none); ``delay_s`` the loop's dead time; ``phase_margin_deg``."""
+
+    inertia: np.ndarray
+    omega_n: np.ndarray
+    k_max: np.ndarray
+    b_max: np.ndarray
+    ki_max: np.ndarray
+    tau_max: np.ndarray
+    rate_max: np.ndarray
+    delay_s: float
+    phase_margin_deg: float
+
+
+def loop_delay_s(params: PlantParams) -> float:
+    """Dead time of the feedback path, s: the hardware's (:meth:`HardwareParams.loop_delay_s`),
+    or half a period of zero-order hold on the ideal plant."""
+    return 0.5 * params.dt if params.hardware is None else params.hardware.loop_delay_s(params.dt)
+
+
+def loop_limits(params: PlantParams, model: DynamicsModel, q_ref: np.ndarray,
+                phase_margin_deg: float = 45.0) -> LoopLimits:
+    """The ceilings for ``params``'s plant, with ``model``'s inertia at ``q_ref`` (rad)."""
+    T = loop_delay_s(params)
+    wn = (PD_LEAD_RAD - math.radians(phase_margin_deg)) / (CROSSOVER_RATIO * T)
+    if wn <= 0:
+        raise ValueError(f"a phase margin of {phase_margin_deg} deg leaves no bandwidth")
+    J = np.diag(np.asarray(model.mass(np.asarray(q_ref, dtype=float)))).copy()
+    k_max = J * wn**2
+    h = params.hardware
+    rate = (np.full(3, np.inf) if h is None or h.torque_rate_limit_nm_s is None
+            else np.asarray(h.torque_rate_limit_nm_s, dtype=float))
+    return LoopLimits(J, np.full(3, wn), k_max, 2.0 * J * wn, k_max * wn / 4.0,
+                      np.asarray(params.torque_limit_nm, dtype=float), rate, T, phase_margin_deg)

@@ -7,7 +7,7 @@ from ewrehab.control.controllers import PD
 from ewrehab.control.loop import CompliantLoop, TrajectorySource, deadband_torque
 from ewrehab.plant.dynamics import PlantParams
 from ewrehab.plant.mujoco_arm import ArmPlant
-from ewrehab.experiments.compliance import motion_delays
+from ewrehab.experiments.compliance import DelayResult, motion_delays
 from ewrehab.experiments.session import SessionLog, run_session
 from ewrehab.experiments.trajectories import minimum_jerk_sequence, reference_signal
 from ewrehab.fusion.chain import JOINT_CHANNELS, ChainConfig, robot_chain
@@ -54,7 +54,9 @@ def test_pd_tracks_a_sine_on_the_plant(plant):
                          PD(model=plant.nominal_model(seed=0)), joint_channels={})
     log = run_session(loop, plant, len(q), q[0])
     err = np.degrees(np.abs(log.q_ref - log.q))[500:]
-    assert np.all(err.max(0) < 5.0) and np.all(err.mean(0) < 2.0)
+    # measured (hand-set PD, omega_n 30 rad/s): max 0.43 / 1.28 / 2.56 deg, mean 0.18 / 0.89 / 1.87 deg;
+    # the bounds allow 1.5x that, per joint
+    assert np.all(err.max(0) < [0.65, 1.9, 3.8]) and np.all(err.mean(0) < [0.27, 1.35, 2.8])
     np.testing.assert_array_equal(log.q_ref, q)
 
 
@@ -64,10 +66,38 @@ def test_motion_delays_from_drive_onset_to_velocity_onset():
     qd = np.zeros((5000, 3))
     qd[(t >= 1.25) & (t < 1.8), 0] = 1.0   # +1 pulse at 1.0 s, motion 250 ms later
     qd[(t >= 3.1) & (t < 3.6), 0] = -1.0   # -1 pulse at 3.0 s, motion 100 ms later
-    z = np.zeros((5000, 3))
-    log = SessionLog(t, z, qd, z, z, z, z, z, z, z, z, np.zeros(5000, dtype=int), z)
-    d = motion_delays(log, 0, [(1.0, 1.7, 1), (3.0, 3.6, -1), (4.9, 5.2, 1)], fs)
+    d = motion_delays(_log(t, qd), 0, [(1.0, 1.7, 1), (3.0, 3.6, -1), (4.9, 5.2, 1)], fs)
     assert d == [(1, 0.25), (-1, 0.1)]  # the last pulse runs past the log and is dropped
+
+
+def _log(t, qd):
+    z = np.zeros_like(qd)
+    f = {k: z for k in SessionLog.__dataclass_fields__}
+    return SessionLog(**{**f, "t": t, "qd": qd, "intent_dir": np.zeros(len(t), dtype=int), "emg": z})
+
+
+def test_motion_onset_is_relative_to_the_motion_at_the_pulse_onset():
+    # the same responses as above, but the robot drifts (at -0.3 rad/s, then +0.2) when each pulse
+    # starts: the delay is that of the change of velocity, not of the drift
+    fs = 1000.0
+    t = np.arange(5000) / fs
+    qd = np.zeros((5000, 3))
+    qd[(t >= 0.5) & (t < 1.25), 0] = -0.3
+    qd[(t >= 1.25) & (t < 1.8), 0] = 0.7
+    qd[(t >= 2.5) & (t < 3.1), 0] = 0.2
+    qd[(t >= 3.1) & (t < 3.6), 0] = -0.8
+    d = motion_delays(_log(t, qd), 0, [(1.0, 1.7, 1), (3.0, 3.6, -1)], fs)
+    assert d == [(1, 0.25), (-1, 0.1)]
+
+
+def test_lambda_weights_both_directions_so_the_reference_scores_exactly_one():
+    # 5 positive and 3 negative cycles of unequal delays: pooling the cycles would give 0.909 x
+    per = [(1, 0.2)] * 5 + [(-1, 0.1)] * 3
+    ref = DelayResult(0.2, 0.1, per, 0.0)
+    assert ref.t_react_s == pytest.approx(0.15)
+    assert 1.0 / ref.ratio(ref.t_react_s) == 1.0
+    faster = DelayResult(0.1, 0.05, [(1, 0.1)] * 5 + [(-1, 0.05)] * 3, 0.0)
+    assert 1.0 / faster.ratio(ref.t_react_s) == pytest.approx(2.0)
 
 
 def test_deadband_kernel_is_the_numpy_formula_bit_for_bit():

@@ -147,3 +147,12 @@ def test_every_controller_within_the_limits_is_stable_with_the_delay_and_the_enc
     assert not pd.within(lim)
     log = simulate_tracking(pd, sc, ArmPlant(params, seed=1))
     assert np.mean(np.abs(log.tau_motor[:, 0]) >= 0.999 * lim.tau_max[0]) > 0.05
+
+
+def test_a_stiff_barely_damped_law_below_both_ceilings_has_no_margin_and_is_rejected():
+    params = realistic_params()
+    model = nominal_model(0.2, 0, params, mode="lumped")
+    lim = loop_limits(params, model, Q_LUMPED)
+    ok = PD(PDParams(kp=tuple(0.5 * lim.k_max), kd=tuple(0.8 * lim.b_max)), model=model)
+    stiff = PD(PDParams(kp=tuple(0.5 * lim.k_max), kd=tuple(0.01 * lim.b_max)), model=model)
+    assert ok.within(lim) and not stiff.within(lim)

@@ -130,11 +130,16 @@ class TunableController:
         raise NotImplementedError
 
     def within(self, limits) -> bool:
-        """True when :meth:`stiffness` respects a :class:`~ewrehab.control.limits.LoopLimits`."""
+        """True when :meth:`stiffness` respects a :class:`~ewrehab.control.limits.LoopLimits`: K, B
+        and the integral gain below the ceilings, and the phase margin of (K, B) on the nominal
+        inertia with the loop's dead time at least the limits' margin."""
+        from .limits import phase_margin_rad
+
         k, b, ki = self.stiffness(limits.inertia)
         tol = 1.0 + 1e-9
+        pm = phase_margin_rad(k, b, limits.inertia, limits.delay_s)
         return bool(np.all(k <= limits.k_max * tol) and np.all(b <= limits.b_max * tol)
-                    and np.all(ki <= limits.ki_max * tol))
+                    and np.all(ki <= limits.ki_max * tol) and np.all(pm >= np.radians(limits.phase_margin_deg) - 1e-9))
 
     @classmethod
     def tuning_bounds(cls, limits) -> list[tuple[float, float]]:

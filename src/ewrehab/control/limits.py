@@ -10,8 +10,10 @@ a dead time T costs ω_c T of it. Asking for ``phase_margin_deg`` left gives the
 
 per joint with J the nominal model's inertia at the reference pose (what a designer knows).
 Every controller's linearised stiffness and damping (``TunableController.stiffness``) must
-stay below them, and its integral gain below ``ki_max = K_max ω_n,max / 4`` (a zero a decade
-below crossover: at most 7° of the margin). Torque and torque-rate limits are the plant's.
+stay below them *and* leave the phase margin at their own crossover (:func:`phase_margin_rad`;
+a stiff, barely damped law is below both ceilings but has no margin), and its integral gain
+below ``ki_max = K_max ω_n,max / 4`` (a zero a decade below crossover: at most 7° of the
+margin). Torque and torque-rate limits are the plant's.
 See docs/control.md, "A fair comparison".
 """
 
@@ -67,3 +69,11 @@ def loop_limits(params: PlantParams, model: DynamicsModel, q_ref: np.ndarray,
             else np.asarray(h.torque_rate_limit_nm_s, dtype=float))
     return LoopLimits(J, np.full(3, wn), k_max, 2.0 * J * wn, k_max * wn / 4.0,
                       np.asarray(params.torque_limit_nm, dtype=float), rate, T, phase_margin_deg)
+
+
+def phase_margin_rad(k: np.ndarray, b: np.ndarray, inertia: np.ndarray, delay_s: float) -> np.ndarray:
+    """Phase margin (rad) of stiffness k and damping b on inertia J with dead time T, per joint:
+    at the crossover ω_c (J ω_c² = |k + j b ω_c|), atan2(b ω_c, k) − ω_c T."""
+    k, b, J = (np.asarray(x, dtype=float) for x in (k, b, inertia))
+    wc = np.sqrt((b**2 + np.sqrt(b**4 + 4.0 * J**2 * k**2)) / (2.0 * J**2))
+    return np.arctan2(b * wc, k) - wc * delay_s

@@ -205,7 +205,7 @@ def budget_for(n_gains: int, evals_per_gain: int) -> tuple[int, int]:
     return n_part, max(1, int(math.ceil(evals_per_gain * n_gains / n_part)) - 1)
 
 
-def tune_controllers(seed: int = 0, quick: bool = False, evals_per_gain: int = 16, tuner_seeds: int = 2,
+def tune_controllers(seed: int = 0, quick: bool = False, evals_per_gain: int = 20, tuner_seeds: int = 2,
                      rate_weight: float = 0.1, plant_params: PlantParams | None = None,
                      names: tuple[str, ...] | None = None, map_fn=None,
                      progress: Callable[[str], None] | None = None,

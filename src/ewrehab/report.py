@@ -27,9 +27,10 @@ def _window(result: FusionResult, n_cycles: int = 3) -> slice:
     return slice(int(np.searchsorted(rec.t, t0)), int(np.searchsorted(rec.t, t1)))
 
 
-def save_figure(fig, path: Path) -> str:
-    """Save and close a figure; returns the file name."""
-    fig.tight_layout()
+def save_figure(fig, path: Path, top_in: float = 0.0) -> str:
+    """Save and close a figure, leaving ``top_in`` inches free above the axes (for a figure
+    legend); returns the file name."""
+    fig.tight_layout(rect=(0, 0, 1, 1 - top_in / fig.get_figheight()))
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path.name
@@ -76,12 +77,13 @@ def figures(result: FusionResult, out: Path) -> dict[str, str]:
         thr = result.config.chain.threshold_n
         ax.axhline(thr, color="k", lw=0.5, ls="--", label=f"{thr:g} N threshold")
         ax.set_title(f"K = {r.gain:g}")
-    axs[0, 0].legend(fontsize=7, loc="upper right")
+    h, lab = axs[0, 0].get_legend_handles_labels()
+    fig.legend(h, lab, loc="upper center", ncol=len(lab), fontsize=8, frameon=False)
     for ax in axs[1]:
         ax.set_xlabel("time (s)")
     for ax in axs[:, 0]:
         ax.set_ylabel("force (N)")
-    names["Fig 7: Kalman fusion at each gain"] = save_figure(fig, out / "fig7_fusion_gains.png")
+    names["Fig 7: Kalman fusion at each gain"] = save_figure(fig, out / "fig7_fusion_gains.png", top_in=0.3)
 
     sl13 = _window(result, 10)
     fig, ax = plt.subplots(figsize=(9, 3))

@@ -58,10 +58,9 @@ def tracking_figures(res: TrackingResult, out: Path) -> dict[str, str]:
             ax.set_xlabel("time (s)")
         h, lab = axs[0, 0].get_legend_handles_labels()
         fig.legend(h, lab, loc="upper center", ncol=len(lab), fontsize=8, frameon=False)
-        fig.tight_layout(rect=(0, 0, 1, 1 - 0.35 / fig.get_figheight()))
         caption = ("Fig 10: pulse, triangular and sinusoidal references, no disturbance" if keys
                    else f"Fig 11: human-like minimum-jerk trajectory with disturbance ({scen[0]})")
-        names[f"{caption}; {_err_caption(res, scen)}"] = save_figure(fig, out / f"{fig_name}_tracking.png")
+        names[f"{caption}; {_err_caption(res, scen)}"] = save_figure(fig, out / f"{fig_name}_tracking.png", top_in=0.3)
     fig, ax = plt.subplots(figsize=(8, 3.6))
     for t in res.tuning.tuned:
         ls = "-" if t.tuner_seed % 1000 == 0 else "--"

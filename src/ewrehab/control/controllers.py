@@ -129,17 +129,22 @@ class TunableController:
         (N*m/(rad*s)) about the reference, at their largest, for joint inertias ``inertia``."""
         raise NotImplementedError
 
-    def within(self, limits) -> bool:
-        """True when :meth:`stiffness` respects a :class:`~ewrehab.control.limits.LoopLimits`: K, B
-        and the integral gain below the ceilings, and the phase margin of (K, B) on the nominal
-        inertia with the loop's dead time at least the limits' margin."""
+    def violation(self, limits) -> float:
+        """How far :meth:`stiffness` lies outside a :class:`~ewrehab.control.limits.LoopLimits`
+        (0 inside): the sum over joints of the relative excess of K, B and the integral gain over
+        their ceilings and of the phase margin's shortfall (of (K, B) on the nominal inertia with
+        the loop's dead time) relative to the required margin."""
         from .limits import phase_margin_rad
 
         k, b, ki = self.stiffness(limits.inertia)
-        tol = 1.0 + 1e-9
+        pm_min = np.radians(limits.phase_margin_deg)
         pm = phase_margin_rad(k, b, limits.inertia, limits.delay_s)
-        return bool(np.all(k <= limits.k_max * tol) and np.all(b <= limits.b_max * tol)
-                    and np.all(ki <= limits.ki_max * tol) and np.all(pm >= np.radians(limits.phase_margin_deg) - 1e-9))
+        parts = (k / limits.k_max - 1.0, b / limits.b_max - 1.0, ki / limits.ki_max - 1.0, (pm_min - pm) / pm_min)
+        return float(sum(np.sum(np.maximum(x, 0.0)) for x in parts))
+
+    def within(self, limits) -> bool:
+        """True when :meth:`violation` is 0 (to round-off)."""
+        return self.violation(limits) <= 1e-9
 
     @classmethod
     def tuning_bounds(cls, limits) -> list[tuple[float, float]]:

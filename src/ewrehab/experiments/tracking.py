@@ -132,9 +132,15 @@ def tracking_cost(log: SessionLog, tau_max: np.ndarray, rate_weight: float) -> f
     return float(np.sum(e) + rate_weight * np.sum(r))
 
 
+#: Cost of a gain vector outside the loop limits: this plus its violation, without a run. Every
+#: run within the limits costs less, so a feasible point always beats an infeasible one, and
+#: among infeasible points the smaller violation wins (Deb's feasibility rules, 2000).
+INFEASIBLE_COST = 100.0
+
+
 class TrackingCost:
     """Picklable cost of a gain vector for one controller class (for a process pool's map):
-    ``inf`` outside the loop limits or when the run diverges."""
+    :data:`INFEASIBLE_COST` + violation outside the loop limits, ``inf`` when the run diverges."""
 
     def __init__(self, cls, model, scenario: Scenario, params: PlantParams, limits: LoopLimits,
                  rate_weight: float, fixed: dict, seed: int) -> None:
@@ -150,8 +156,9 @@ class TrackingCost:
 
     def __call__(self, v: np.ndarray) -> float:
         ctl = self.controller(v)
-        if not ctl.within(self.limits):
-            return float("inf")
+        excess = ctl.violation(self.limits)
+        if excess > 1e-9:
+            return INFEASIBLE_COST + excess
         if self._plant is None:
             self._plant = ArmPlant(self.params, seed=self.seed)
         try:
@@ -205,7 +212,7 @@ def budget_for(n_gains: int, evals_per_gain: int) -> tuple[int, int]:
     return n_part, max(1, int(math.ceil(evals_per_gain * n_gains / n_part)) - 1)
 
 
-def tune_controllers(seed: int = 0, quick: bool = False, evals_per_gain: int = 20, tuner_seeds: int = 2,
+def tune_controllers(seed: int = 0, quick: bool = False, evals_per_gain: int = 40, tuner_seeds: int = 2,
                      rate_weight: float = 0.1, plant_params: PlantParams | None = None,
                      names: tuple[str, ...] | None = None, map_fn=None,
                      progress: Callable[[str], None] | None = None,

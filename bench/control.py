@@ -46,7 +46,7 @@ from ewrehab.control.controllers import DESMC, PD
 from ewrehab.control.fuzzy_pid import AFPID
 from ewrehab.control.loop import CompliantLoop, deadband_torque, interaction_tick
 from ewrehab.plant.dynamics import PlantParams
-from ewrehab.plant.mujoco_arm import O_CUFF, O_F, O_Q, O_QD, O_TAU, ArmPlant
+from ewrehab.plant.mujoco_arm import O_CUFF, O_F, O_Q, O_QD, O_QDT, O_QT, O_TAU, ArmPlant
 from ewrehab.control.types import JointState, Reference
 from ewrehab.experiments import compliance as comp
 from ewrehab.experiments.session import SessionLog, run_session
@@ -161,11 +161,13 @@ def instrumented_session(loop: CompliantLoop, plant, n_ticks: int, q0: np.ndarra
         loop.tare(rest["emg"], rest["f"], rest["q"])
         loop.reset(q.copy())
         tare_fit = clock() - t0
-    rows = {k: np.zeros((n_ticks, 3)) for k in ("q", "qd", "q_ref", "qd_ref", "tau_motor", "tau_h", "fused_n",
-                                                  "measured_n", "tau_cuff", "tau_muscle")}
+    rows = {k: np.zeros((n_ticks, 3)) for k in ("q", "qd", "q_meas", "qd_meas", "tau_cmd", "q_ref", "qd_ref",
+                                                  "tau_motor", "tau_h", "fused_n", "measured_n", "tau_cuff",
+                                                  "tau_muscle")}
     intent = np.zeros(n_ticks, dtype=np.int64)
     emg_log = np.zeros((n_ticks, n_emg))
     tau_mus = np.zeros(3)
+    q_true, qd_true = out[O_QT], out[O_QDT]
     chain, reference, controller = loop.chain, loop.reference, loop.controller
     stamps = []
     ap = stamps.append
@@ -173,17 +175,19 @@ def instrumented_session(loop: CompliantLoop, plant, n_ticks: int, q0: np.ndarra
         t0 = clock()
         emg, tau_mus, intent[i] = subject(qd)
         emg_log[i] = emg
-        rows["q"][i], rows["qd"][i] = q, qd
+        rows["q"][i], rows["qd"][i] = q_true, qd_true
+        rows["q_meas"][i], rows["qd_meas"][i] = q, qd
         t1 = clock()
         # --- CompliantLoop.tick(emg, f_sensor, q, qd, dt), written out ---
-        o = chain.step(emg, f_sensor=f_sensor, q=rows["q"][i])
+        o = chain.step(emg, f_sensor=f_sensor, q=rows["q_meas"][i])
         t2 = clock()
         interaction_tick(o, loop._gather, loop.deadband_n, loop._buf)
         t3 = clock()
         loop.ref = reference.update(loop.tau_h, dt)
         t4 = clock()
-        tau = controller.update(JointState(rows["q"][i], rows["qd"][i]), loop.ref, dt)
+        tau = controller.update(JointState(rows["q_meas"][i], rows["qd_meas"][i]), loop.ref, dt)
         t5 = clock()
+        rows["tau_cmd"][i] = tau
         # --- end of tick ---
         rows["q_ref"][i], rows["qd_ref"][i] = loop.ref.q, loop.ref.qd
         rows["tau_h"][i], rows["fused_n"][i], rows["measured_n"][i] = loop.tau_h, loop.fused, loop.measured

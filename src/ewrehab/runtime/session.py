@@ -509,9 +509,9 @@ class Session:
             realtime_setup(cfg.session.sched_fifo, -1, WORKER_PRIORITY)
         self.writer.start()
         try:
+            self._warm_up()  # first: a device's stream must not age while numba loads its caches
             for dev in self.dev.devices():
                 dev.start()
-            self._warm_up()
             switch = sys.getswitchinterval()
             with frozen_gc():
                 if cfg.session.realtime:

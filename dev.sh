@@ -2,33 +2,60 @@
 # Fresh-machine entry points; only Python >= 3.11 is needed.
 #   bash dev.sh run   [ewrehab reproduce options]  install into .venv, run the main job (report/)
 #   bash dev.sh test  [pytest options]          install with the test extras, run the suite
-#   bash dev.sh bench                           install with the dev extras, run the benchmarks
+#   bash dev.sh bench                           also install the bench extras, run the benchmarks
+#   bash dev.sh freeze                          refresh constraints.txt (see below)
+# Versions: by default pip installs the latest releases. With PIP_CONSTRAINT=constraints.txt
+# (which .ci/run sets) every install, the wheel test's included, gets the versions the suite
+# last passed with, so a new numpy, numba or MuJoCo cannot change the results it pins.
+# `freeze` installs the latest releases into a fresh temporary venv, runs the whole suite
+# there (the wheel test too) and, only if it passes, writes their versions to constraints.txt.
 set -euo pipefail
+if [ -n "${PIP_CONSTRAINT:-}" ] && [ -f "$PIP_CONSTRAINT" ]; then
+  PIP_CONSTRAINT=$(cd "$(dirname "$PIP_CONSTRAINT")" && pwd)/$(basename "$PIP_CONSTRAINT")
+  export PIP_CONSTRAINT
+fi
 cd "$(dirname "$0")"
 PY=${PYTHON:-python3}
 VENV=.venv
+cmd=${1:-run}
+shift || true
+if [ "$cmd" = freeze ]; then
+  unset PIP_CONSTRAINT
+  tmp=$(mktemp -d)
+  trap 'rm -rf "$tmp"' EXIT
+  VENV=$tmp/venv
+fi
 if [ ! -x "$VENV/bin/python" ]; then
   "$PY" -m venv "$VENV"
   "$VENV/bin/python" -m pip install -q --upgrade pip
 fi
-cmd=${1:-run}
-shift || true
 case "$cmd" in
   run)
     "$VENV/bin/python" -m pip install -q -e .
     exec "$VENV/bin/ewrehab" reproduce --out report "$@"
     ;;
   test)
-    "$VENV/bin/python" -m pip install -q -e ".[test,dev]"
+    "$VENV/bin/python" -m pip install -q -e ".[test]"
     exec "$VENV/bin/python" -m pytest -n 2 "$@"
     ;;
   bench)
-    "$VENV/bin/python" -m pip install -q -e ".[test,dev]"
+    "$VENV/bin/python" -m pip install -q -e ".[test,bench]"
     "$VENV/bin/python" bench/sensing.py "$@"
     exec "$VENV/bin/python" bench/control.py "$@"
     ;;
+  freeze)
+    # setuptools too: the latest is what `python -m build` puts in its isolated build env
+    "$VENV/bin/python" -m pip install -q --upgrade --upgrade-strategy eager -e ".[test,bench]" setuptools
+    EWREHAB_TEST_WHEEL=1 "$VENV/bin/python" -m pytest -n 2 "$@"
+    { echo "# Versions the suite last passed with (bash dev.sh freeze; $("$VENV/bin/python" -V))."
+      echo "# Used by .ci/run through PIP_CONSTRAINT; bash dev.sh test without it gets the latest."
+      "$VENV/bin/python" -m pip freeze --all --exclude-editable | grep -viE '^(pip|ewrehab)( |=|@)'
+    } > constraints.txt.tmp
+    mv constraints.txt.tmp constraints.txt
+    echo "wrote constraints.txt"
+    ;;
   *)
-    echo "usage: bash dev.sh run|test|bench [args]" >&2
+    echo "usage: bash dev.sh run|test|bench|freeze [args]" >&2
     exit 2
     ;;
 esac

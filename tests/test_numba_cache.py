@@ -85,3 +85,13 @@ def test_an_edited_dependency_kernel_takes_effect(tmp_path):
     assert dir1 != dir0 and hits1 == 0  # a new source key: recompiled, nothing deleted by hand
     assert abs(f1 - (f0 + 1000.0)) < 1e-9 * abs(f1)
     assert not any((root / "ewrehab").rglob("*.nb[ic]"))  # nothing written into the package tree
+
+
+def test_numba_imported_first_still_caches_in_the_keyed_folder(tmp_path):
+    code = ("import numba, ewrehab; from ewrehab.sensing.emg_force import quadratic_tick; "
+            "print(numba.config.CACHE_DIR == str(ewrehab.NUMBA_CACHE_DIR), quadratic_tick.stats.cache_path)")
+    r = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, timeout=120,
+                       env=_env(EWREHAB_NUMBA_CACHE_DIR=str(tmp_path / "c")))
+    assert r.returncode == 0, r.stderr
+    same, where = r.stdout.split()
+    assert same == "True" and Path(where).parent.parent == tmp_path / "c"

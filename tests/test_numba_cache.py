@@ -48,11 +48,11 @@ def _probe(root: Path, env: dict) -> tuple[float, int, str]:
     return float(f), int(hits), where
 
 
-def _edit(root: Path) -> None:
+def _edit(root: Path, old: str, new: str) -> None:
     p = root / "ewrehab" / "sensing" / "emg_force.py"
     src = p.read_text()
-    assert src.count(EDIT_FROM) == 1
-    p.write_text(src.replace(EDIT_FROM, EDIT_TO))
+    assert src.count(old) == 1
+    p.write_text(src.replace(old, new))
 
 
 def _env(**kw) -> dict:
@@ -67,7 +67,7 @@ def test_stock_numba_keying_runs_the_stale_kernel(tmp_path):
     (root / "ewrehab" / "_numba_cache.py").write_text("def configure(package_dir, version):\n    return None\n")
     env = _env(NUMBA_CACHE_DIR=str(tmp_path / "stock_cache"))
     f0, _, _ = _probe(root, env)
-    _edit(root)
+    _edit(root, EDIT_FROM, EDIT_TO)
     f1, hits, _ = _probe(root, env)
     assert hits >= 1 and f1 == f0  # stale: the edited quadratic_tick is not what chain_tick runs
 
@@ -77,13 +77,14 @@ def test_an_edited_dependency_kernel_takes_effect(tmp_path):
     cache = tmp_path / "cache"
     env = _env(EWREHAB_NUMBA_CACHE_DIR=str(cache), NUMBA_CACHE_DIR=str(tmp_path / "ignored"))
     f0, hits0, dir0 = _probe(root, env)
-    f0b, hits0b, dir0b = _probe(root, env)
-    assert (hits0, f0b, dir0b) == (0, f0, dir0) and hits0b >= 1  # compiled once, then loaded from the cache
-    assert Path(dir0).parent == cache and any(Path(dir0).rglob("*.nbc"))
-    _edit(root)
+    assert hits0 == 0 and Path(dir0).parent == cache and any(Path(dir0).rglob("*.nbc"))
+    _edit(root, EDIT_FROM, EDIT_TO)
     f1, hits1, dir1 = _probe(root, env)
     assert dir1 != dir0 and hits1 == 0  # a new source key: recompiled, nothing deleted by hand
     assert abs(f1 - (f0 + 1000.0)) < 1e-9 * abs(f1)
+    _edit(root, EDIT_TO, EDIT_FROM)
+    f2, hits2, dir2 = _probe(root, env)
+    assert (f2, dir2) == (f0, dir0) and hits2 >= 1  # back to the first sources: their cache is used again
     assert not any((root / "ewrehab").rglob("*.nb[ic]"))  # nothing written into the package tree
 
 

@@ -96,3 +96,15 @@ def test_numba_imported_first_still_caches_in_the_keyed_folder(tmp_path):
     assert r.returncode == 0, r.stderr
     same, where = r.stdout.split()
     assert same == "True" and Path(where).parent.parent == tmp_path / "c"
+
+
+def test_an_unwritable_cache_root_falls_back_to_the_temporary_folder(tmp_path):
+    (tmp_path / "a_file").write_text("")
+    env = _env(EWREHAB_NUMBA_CACHE_DIR=str(tmp_path / "a_file" / "root"), TMPDIR=str(tmp_path / "tmp"))
+    (tmp_path / "tmp").mkdir()
+    r = subprocess.run([sys.executable, "-c", "import ewrehab; print(ewrehab.NUMBA_CACHE_DIR)"], cwd=tmp_path,
+                       env=env, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    where = Path(r.stdout.strip())
+    assert where.is_dir() and where.parent.parent == tmp_path / "tmp" and where.parent.name.startswith("ewrehab-numba-")
+    assert where.name == Path(ewrehab.NUMBA_CACHE_DIR).name  # the same source key

@@ -57,7 +57,8 @@ def configure(package_dir: Path, version: str) -> Path:
     key = source_key(package_dir, version)
     path = cache_root() / key
     if not _writable(path):
-        path = Path(tempfile.gettempdir()) / f"ewrehab-numba-{os.getuid() if hasattr(os, 'getuid') else 'user'}" / key
+        user = os.getuid() if hasattr(os, "getuid") else os.environ.get("USERNAME", "user")
+        path = Path(tempfile.gettempdir()) / f"ewrehab-numba-{user}" / key
         path.mkdir(parents=True, exist_ok=True)
     os.environ["NUMBA_CACHE_DIR"] = str(path)
     config = sys.modules.get("numba.core.config")

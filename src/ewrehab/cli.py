@@ -31,6 +31,20 @@ _JSON_HELP = "print one JSON object on stdout instead of text"
 out = Console()
 
 
+def _print_version(value: bool) -> None:
+    if value:
+        from . import __version__
+
+        sys.stdout.write(f"ewrehab {__version__}\n")
+        raise typer.Exit()
+
+
+@app.callback()
+def _root(version: Annotated[bool, typer.Option("--version", callback=_print_version, is_eager=True,
+                                                help="print the version and exit")] = False) -> None:
+    pass
+
+
 def _one_line(e: BaseException) -> str:
     if isinstance(e, ValidationError):
         first = e.errors()[0]

@@ -13,7 +13,6 @@ Errors name the CLI flags, which are also the keyword arguments with ``_`` for `
 
 from __future__ import annotations
 
-import json
 import math
 import re
 from collections.abc import Callable
@@ -31,7 +30,7 @@ from .fusion.chain import ChainConfig, FusedChannel, IntentionChain
 from .fusion.intention import IntentionDetector
 from .io.atomic import atomic_paths, refuse_overwrite, write_json
 from .io.recordings import _split_unit, open_recording
-from .sensing.emg_force import QuadraticForceModel
+from .sensing.emg_force import QuadraticForceModel, read_model_json
 from .sensing.mains import detect_mains
 from .storage.export import is_session_ref, session_as_xdf
 
@@ -133,14 +132,7 @@ class Calibration:
     def load(cls, path: str | Path) -> "Calibration":
         """Read a model file written by :meth:`save` (or by the one-model ``QuadraticForceModel.save``)."""
         p = Path(path)
-        if not p.is_file():
-            raise UserInputError(f"model file not found: {p}")
-        try:
-            d = json.loads(p.read_text(encoding="utf-8-sig"))
-        except (json.JSONDecodeError, UnicodeDecodeError):
-            raise UserInputError(f"model file is not JSON: {p}") from None
-        if not isinstance(d, dict):
-            raise UserInputError(f"model file is not a JSON object: {p}")
+        d = read_model_json(p)
         entries = d.get("models", [d])
         if not isinstance(entries, list) or not entries or not all(isinstance(e, dict) for e in entries):
             raise UserInputError(f"model file {p.name}: 'models' must be a list of model objects")

@@ -242,16 +242,21 @@ class QuadraticForceModel:
     @classmethod
     def load(cls, path: str | Path) -> "QuadraticForceModel":
         """Read and validate a model written by :meth:`save`."""
-        p = Path(path)
-        if not p.is_file():
-            raise UserInputError(f"model file not found: {p}")
-        try:
-            d = json.loads(p.read_text(encoding="utf-8-sig"), parse_constant=_no_constant)
-        except (json.JSONDecodeError, UnicodeDecodeError, ValueError):
-            raise UserInputError(f"model file is not valid JSON: {p}") from None
-        if not isinstance(d, dict):
-            raise UserInputError(f"model file is not a JSON object: {p}")
-        return cls.from_dict(d, f"model file {p}")
+        return cls.from_dict(read_model_json(path), f"model file {path}")
+
+
+def read_model_json(path: str | Path) -> dict:
+    """A model file's JSON object (strict JSON: NaN and Infinity refused; a BOM allowed)."""
+    p = Path(path)
+    if not p.is_file():
+        raise UserInputError(f"model file not found: {p}")
+    try:
+        d = json.loads(p.read_text(encoding="utf-8-sig"), parse_constant=_no_constant)
+    except (json.JSONDecodeError, UnicodeDecodeError, ValueError):
+        raise UserInputError(f"model file is not valid JSON: {p}") from None
+    if not isinstance(d, dict):
+        raise UserInputError(f"model file is not a JSON object: {p}")
+    return d
 
 
 def _no_constant(name: str):

@@ -14,8 +14,8 @@ from pathlib import Path
 import ewrehab
 
 PKG = Path(ewrehab.__file__).resolve().parent
-EDIT_FROM = "f = coef[0] + rms_v * (coef[1] + rms_v * coef[2])"
-EDIT_TO = "f = 1000.0 + coef[0] + rms_v * (coef[1] + rms_v * coef[2])"
+EDIT_FROM = "    return f, clamped\n"
+EDIT_TO = "    return f + 1000.0, clamped\n"
 
 # runs the fused chain (chain_block -> chain_tick -> quadratic_tick) in a fresh interpreter;
 # prints the sEMG force (N), the cache hits of chain_block and ewrehab's cache folder

@@ -42,7 +42,9 @@ def _summary(console: Console, result, folder: Path, session_id: str) -> None:
                   f"of {tm['ticks']} ticks; compute p99 {tm.get('compute_p99_us', float('nan')):.1f} us", highlight=False)
     console.print(f"  scheduling: {result.realtime['sched']}; affinity {result.realtime['affinity']}", highlight=False)
     m = result.metrics
-    console.print(f"  repetitions {m['repetitions']}, range reached {m['range_reached_deg']} deg, "
+    rng = m['range_reached_deg']
+    reached = "n/a" if rng is None else " to ".join(f"{v:.1f}" for v in rng)
+    console.print(f"  repetitions {m['repetitions']}, range reached {reached} deg, "
                   f"time to safe stop {m['time_to_safe_stop_ms']:.1f} ms", highlight=False)
     for f in result.faults:
         console.print(f"  fault at {f['t_s']:.3f} s: {f['reason']}; safe stop in {f['time_to_safe_stop_ms']:.1f} ms",

@@ -358,8 +358,10 @@ class Session:
             self.request_estop("e-stop key")
         if self._estop_request:
             extra |= F_EXTERNAL
-        sup.check_inputs(t, e.x, e.t_s, emg_new, f.x, f.t_s, f_new, d.q, d.qd, d.t_s, d.status != DRIVE_OK, estop,
-                         extra)
+        # the watchdog starts with the clock: a device sample from before the session start (a
+        # stream opened during set-up) counts as taken at t = 0, so it goes stale input_max_age later
+        sup.check_inputs(t, e.x, max(e.t_s, 0.0), emg_new, f.x, max(f.t_s, 0.0), f_new, d.q, d.qd, max(d.t_s, 0.0),
+                         d.status != DRIVE_OK, estop, extra)
         if sup.warnings != self._warn_prev:
             self._warn_events(t, sup.warnings & ~W_CLIP)
         if not sup.emg_ok and not self.loop.force_only:

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import contextlib
 import multiprocessing as mp
-import os
 import signal
 import sys
 import time
@@ -25,6 +24,7 @@ import typer
 from rich.console import Console
 
 from .errors import UserInputError
+from .io.atomic import write_text
 from .runtime.config import RunConfig, default_toml, load_config, with_overrides
 from .console_view import view_main
 from .runtime.snapshot import IDX, NBYTES, Snapshot
@@ -161,9 +161,7 @@ def config_init(
     """Write the default configuration, every field commented."""
     if out.exists() and not force:
         raise UserInputError(f"{out} exists (use --force to replace it)")
-    tmp = out.with_name(out.name + ".tmp")
-    tmp.write_text(default_toml(), encoding="utf-8")
-    os.replace(tmp, out)
+    write_text(out, default_toml())
     Console().print(f"wrote {out}", highlight=False)
 
 

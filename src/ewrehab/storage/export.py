@@ -8,7 +8,6 @@ that would replace an input (a file of the session, the index) is refused.
 
 from __future__ import annotations
 
-import os
 import tempfile
 from contextlib import contextmanager
 from pathlib import Path
@@ -18,6 +17,7 @@ import numpy as np
 import pandas as pd
 
 from ..errors import UserInputError
+from ..io.atomic import atomic_path
 from ..io.xdf_write import XdfStream, write_xdf
 from .index import SessionIndex, locate_session
 from .paths import data_dir, index_path, is_session_id
@@ -55,22 +55,11 @@ def check_output(out: Path, inputs: list[Path]) -> None:
 
 @contextmanager
 def atomic_output(out: Path, inputs: list[Path]) -> Iterator[Path]:
-    """Yield a temporary path beside ``out``; rename it to ``out`` if the block succeeds.
-    Refuses an ``out`` that is, or lies inside, one of ``inputs``."""
-    out = Path(out)
+    """Yield a temporary path beside ``out``, renamed to ``out`` if the block succeeds
+    (:func:`~ewrehab.io.atomic.atomic_path`). Refuses an ``out`` that is, or lies inside, one of ``inputs``."""
     check_output(out, inputs)
-    if not out.parent.is_dir():
-        raise UserInputError(f"output folder {out.parent} does not exist")
-    if out.is_dir():
-        raise UserInputError(f"output {out} is a folder")
-    fd, tmp = tempfile.mkstemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent)
-    os.close(fd)
-    try:
-        yield Path(tmp)
-        os.replace(tmp, out)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+    with atomic_path(out) as tmp:
+        yield tmp
 
 
 def xdf_streams(data: SessionData, names: list[str] | None = None, events: bool = True) -> list[XdfStream]:

@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import UserInputError
+from .c3d import c3d_analogs, open_c3d
 
 UCI_CHANNELS = ("RF", "BF", "VM", "ST")
 UCI_HEADER_LINES = 7
@@ -71,20 +72,16 @@ def load_c3d_elbow(path: str | Path, emg_channels: tuple[str, ...],
     """sEMG analog channels (V, labels as in the file) and the elbow flexion angle (rad; 0 with
     the arm straight) from marker midpoints, at the analog rate. The wrist defaults to the radial
     styloid alone: in the pyomeca trial the ulnar one has a 0.29 s gap."""
-    import ezc3d
-
     p = Path(path)
     if not p.is_file():
         raise UserInputError(f"no such recording: {p}")
-    try:
-        c = ezc3d.c3d(str(p))
-    except Exception as e:  # ezc3d raises plain RuntimeError/IOError on a bad file
-        raise UserInputError(f"{p}: not a readable C3D file ({' '.join(str(e).split())})") from None
+    c = open_c3d(p)
     par = c["parameters"]
-    labels = [str(s).strip() for s in par["ANALOG"]["LABELS"]["value"]]
-    fs = float(par["ANALOG"]["RATE"]["value"][0])
-    analogs = c["data"]["analogs"][0]  # (channels, samples)
-    units = [str(u).strip() for u in par["ANALOG"].get("UNITS", {}).get("value", ["V"] * len(labels))]
+    a = c3d_analogs(c, p.name)
+    labels, units, analogs = a.labels, [u or "V" for u in a.units], a.data  # (channels, samples)
+    if a.rate_hz is None:
+        raise UserInputError(f"{p}: the analog rate is not positive")
+    fs = a.rate_hz
     cols = []
     for name in emg_channels:
         if name not in labels:

@@ -340,6 +340,86 @@ def coriolis_into_ws(par: np.ndarray, q: np.ndarray, qd: np.ndarray, C: np.ndarr
             C[k, j] = acc
 
 
+@njit(cache=True, nogil=True)
+def _cross_into(a0: float, a1: float, a2: float, b: np.ndarray, out: np.ndarray) -> None:
+    out[0] = a1 * b[2] - a2 * b[1]
+    out[1] = a2 * b[0] - a0 * b[2]
+    out[2] = a0 * b[1] - a1 * b[0]
+
+
+@njit(cache=True, nogil=True)
+def bias_into_ws(par: np.ndarray, q: np.ndarray, qd: np.ndarray, tau: np.ndarray, ws: np.ndarray) -> None:
+    """``C(q, qd) qd + G(q)`` (3, N*m) exactly, by one recursive Newton-Euler pass at zero joint
+    acceleration (what :func:`coriolis_into_ws` and :func:`gravity_into_ws` give, without the
+    finite differences). ``ws`` (N_DWS, 3, 3) is scratch (blocks 0-8)."""
+    R = ws[_W_R:_W_R + 3]
+    X = ws[_W_X]
+    Z = ws[_W_Z]
+    P = ws[_W_V, 0]
+    W = ws[_W_W]  # rows: omega, alpha, scratch
+    F = ws[_W_J]  # rows: force on the COM of each level
+    N = ws[_W_D]  # rows: moment about the COM of each level
+    tmp = ws[_W_V, 1]
+    _kinematics(par, q, R, X, Z, P)
+    om, al, t = W[0], W[1], W[2]
+    for r in range(3):
+        om[r] = 0.0
+        al[r] = 0.0
+    # the platform origin P (fixed in level 0, alpha_0 = 0): a_P = w0 x (w0 x P)
+    w0 = qd[0]
+    aP0 = 0.0
+    aP1 = -w0 * w0 * P[1]
+    aP2 = -w0 * w0 * P[2]
+    for k in range(3):
+        # z_k' = omega_{k-1} x z_k; alpha_k += z_k' qd_k; omega_k += z_k qd_k
+        _cross_into(om[0], om[1], om[2], Z[k], tmp)
+        for r in range(3):
+            al[r] += tmp[r] * qd[k]
+            om[r] += Z[k, r] * qd[k]
+        base = D_LEVEL + D_LSIZE * k
+        m = par[base]
+        r0, r1, r2 = X[k, 0], X[k, 1], X[k, 2]
+        if k > 0:
+            r0, r1, r2 = r0 - P[0], r1 - P[1], r2 - P[2]
+        # a = a_o + alpha x r + omega x (omega x r)
+        t[0], t[1], t[2] = r0, r1, r2
+        _cross_into(om[0], om[1], om[2], t, tmp)
+        c0 = al[1] * r2 - al[2] * r1 + om[1] * tmp[2] - om[2] * tmp[1]
+        c1 = al[2] * r0 - al[0] * r2 + om[2] * tmp[0] - om[0] * tmp[2]
+        c2 = al[0] * r1 - al[1] * r0 + om[0] * tmp[1] - om[1] * tmp[0]
+        if k > 0:
+            c0, c1, c2 = c0 + aP0, c1 + aP1, c2 + aP2
+        F[k, 0] = m * (c0 - par[D_G])
+        F[k, 1] = m * (c1 - par[D_G + 1])
+        F[k, 2] = m * (c2 - par[D_G + 2])
+        # N = I alpha + omega x I omega, I = R_k I_c R_k^T
+        for v in range(2):
+            src = al if v == 0 else om
+            u0 = R[k, 0, 0] * src[0] + R[k, 1, 0] * src[1] + R[k, 2, 0] * src[2]
+            u1 = R[k, 0, 1] * src[0] + R[k, 1, 1] * src[1] + R[k, 2, 1] * src[2]
+            u2 = R[k, 0, 2] * src[0] + R[k, 1, 2] * src[1] + R[k, 2, 2] * src[2]
+            i0 = par[base + 4] * u0 + par[base + 5] * u1 + par[base + 6] * u2
+            i1 = par[base + 7] * u0 + par[base + 8] * u1 + par[base + 9] * u2
+            i2 = par[base + 10] * u0 + par[base + 11] * u1 + par[base + 12] * u2
+            for r in range(3):
+                t[r] = R[k, r, 0] * i0 + R[k, r, 1] * i1 + R[k, r, 2] * i2
+            if v == 0:
+                for r in range(3):
+                    N[k, r] = t[r]
+            else:
+                _cross_into(om[0], om[1], om[2], t, tmp)
+                for r in range(3):
+                    N[k, r] += tmp[r]
+    J = W[2]
+    for j in range(3):
+        acc = 0.0
+        for k in range(j, 3):
+            _jac_col(Z, X, P, k, j, J)
+            acc += J[0] * F[k, 0] + J[1] * F[k, 1] + J[2] * F[k, 2]
+            acc += Z[j, 0] * N[k, 0] + Z[j, 1] * N[k, 1] + Z[j, 2] * N[k, 2]
+        tau[j] = acc
+
+
 # Inertial parameters perturbed by nominal_model, per link: mass, first moment m*c (3),
 # principal inertia about the COM (3); then the armature (3).
 _LINK_PARAMS = ("mass", "mc_x", "mc_y", "mc_z", "I_xx", "I_yy", "I_zz")
@@ -358,8 +438,10 @@ def _inertial_vector(p: PlantParams) -> np.ndarray:
     return np.concatenate(rows + [p.armature_kgm2])
 
 
-def _pack_dynamics(p: PlantParams, theta: np.ndarray) -> np.ndarray:
-    """Composite per-level mass, COM and COM inertia (``D_*`` layout) from link parameters."""
+def _pack_dynamics(p: PlantParams, theta: np.ndarray, links: tuple[int, ...] | None = None) -> np.ndarray:
+    """Composite per-level mass, COM and COM inertia (``D_*`` layout) from link parameters: of the
+    links ``links`` (indices into ``_LINK_NAMES``; default all, the rigid-cuff model). A level
+    without a link has zero mass, COM and inertia."""
     g = p.geometry
     pos_s, _ = _sensor_pose(g)
     R_s = _rz(g.theta_rad)
@@ -371,6 +453,8 @@ def _pack_dynamics(p: PlantParams, theta: np.ndarray) -> np.ndarray:
     first = np.zeros((3, 3))
     inertia_o = np.zeros((3, 3, 3))  # about each level's origin, level frame
     for i, level in enumerate(_LINK_LEVEL):
+        if links is not None and i not in links:
+            continue
         row = theta[7 * i : 7 * i + 7]
         m, c, Ic = row[0], row[1:4] / row[0], np.diag(row[4:7])
         if _LINK_NAMES[i] == "handle":  # sensor frame -> ring frame
@@ -381,6 +465,8 @@ def _pack_dynamics(p: PlantParams, theta: np.ndarray) -> np.ndarray:
         inertia_o[level] += Ic + m * (c @ c * np.eye(3) - np.outer(c, c))
     for k in range(3):
         m = mass[k]
+        if m == 0.0:
+            continue
         c = first[k] / m
         b = D_LEVEL + D_LSIZE * k
         par[b] = m

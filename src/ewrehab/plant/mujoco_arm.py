@@ -29,7 +29,7 @@ from . import hardware as hw
 from .dynamics import (ArmDynamics, LinkParams, PlantParams, _handle_link, _sensor_pose, _vec3_in, nominal_model,
                        true_model)
 
-__all__ = ["MODEL_PATH", "PlantOutput", "ArmPlant", "build_mjmodel", "sensor_reading_into",
+__all__ = ["MODEL_PATH", "PlantOutput", "SimulatedArm", "ArmPlant", "build_mjmodel", "sensor_reading_into",
            "O_Q", "O_QD", "O_QH", "O_QDH", "O_CUFF", "O_F", "O_TAU", "O_QT", "O_QDT", "N_OUT"]
 
 #: The packaged MJCF (structure; every number is overwritten from :class:`PlantParams`).
@@ -243,16 +243,23 @@ _NOISE_BLOCK = 4096
 Q0_DEFAULT = np.array([math.radians(-80.0), 0.0, 0.0])
 
 
-class ArmPlant:
-    """The robot + patient arm + cuff + force sensor, stepped at the control rate.
+class SimulatedArm:
+    """The robot + patient arm + cuff + force sensor, stepped at the control rate: everything
+    but the equations of motion, which a subclass integrates (:class:`ArmPlant` in MuJoCo, the
+    reference; :class:`~ewrehab.plant.twin.TwinPlant` compiled).
 
     ``step(tau_motor, tau_muscle, tau_dist=None)`` advances one tick ``dt`` (``n_substeps``
-    MuJoCo steps with the inputs held): ``tau_motor`` (3, N*m) joint torque command, saturated
-    at ``torque_limit_nm``; ``tau_muscle`` (3, N*m) the subject's muscle torques on the human
-    joints; ``tau_dist`` (3, N*m) an external disturbance on the robot joints. Sensor noise is
-    seeded by ``seed`` and restarts on :meth:`reset`. ``model`` / ``data`` are the MuJoCo objects.
-    :meth:`step_fast` is the same step returning the plant's output buffer instead of a
-    :class:`PlantOutput` of fresh arrays.
+    physics steps with the inputs held): ``tau_motor`` (3, N*m) joint torque command, saturated
+    at ``torque_limit_nm`` (and passed through the drive of ``params.hardware``);
+    ``tau_muscle`` (3, N*m) the subject's muscle torques on the human joints; ``tau_dist``
+    (3, N*m) an external disturbance on the robot joints. Sensor noise is seeded by ``seed``
+    and restarts on :meth:`reset`. :meth:`step_fast` is the same step returning the plant's
+    output buffer instead of a :class:`PlantOutput` of fresh arrays.
+
+    A subclass provides ``_physics_init`` (sets ``_qpos`` (6,) rad and ``_qvel`` (6,) rad/s,
+    robot joints then human joints, ``_ctrl`` (3,) N*m and ``_qfrc`` (6,) N*m, arrays the
+    physics reads and writes in place), ``_physics_reset(q, q_human)`` (rest at those angles)
+    and ``_physics_step()`` (``n_substeps`` steps with ``_ctrl`` and ``_qfrc`` held).
     """
 
     def __init__(self, params: PlantParams | None = None, seed: int = 0) -> None:
@@ -261,8 +268,6 @@ class ArmPlant:
         self.params = PlantParams() if params is None else params
         self.seed = int(seed)
         p = self.params
-        self.model = build_mjmodel(p)
-        self.data = mujoco.MjData(self.model)
         self.dt = p.dt
         self._nsub = p.n_substeps
         self._lim = np.asarray(p.torque_limit_nm, dtype=float)
@@ -274,9 +279,7 @@ class ArmPlant:
         self._spar[S_RES] = p.sensor_resolution_n
         self._spar[S_FT:] = pack_params(p.geometry, np.asarray(p.sensor_bias_n, dtype=float))
         self._range = p.joint_range_rad
-        # views of MjData (their memory is fixed for the data's lifetime)
-        d = self.data
-        self._qpos, self._qvel, self._ctrl, self._qfrc = d.qpos, d.qvel, d.ctrl, d.qfrc_applied
+        self._physics_init()
         self._out = np.zeros((N_OUT, 3))
         self._ws = np.zeros((7, 3))
         self._bias = self._spar[S_FT + 4 : S_FT + 7]  # a view: the drift moves it
@@ -293,6 +296,15 @@ class ArmPlant:
         self._true: ArmDynamics | None = None
         self.reset()
 
+    def _physics_init(self) -> None:
+        raise NotImplementedError
+
+    def _physics_reset(self, q: np.ndarray, q_human: np.ndarray) -> None:
+        raise NotImplementedError
+
+    def _physics_step(self) -> None:
+        raise NotImplementedError
+
     # -- state ------------------------------------------------------------------------------
 
     def reset(self, q0: np.ndarray | None = None, q_human0: np.ndarray | None = None) -> PlantOutput:
@@ -304,9 +316,7 @@ class ArmPlant:
         lo, hi = self._range[:, 0], self._range[:, 1]
         if np.any(q < lo - 1e-12) or np.any(q > hi + 1e-12):
             raise UserInputError(f"q0 {np.degrees(q).round(3).tolist()} deg lies outside the joint ranges")
-        mujoco.mj_resetData(self.model, self.data)
-        self._qpos[:3], self._qpos[3:] = q, qh
-        mujoco.mj_forward(self.model, self.data)
+        self._physics_reset(q, qh)
         self._rng = np.random.Generator(np.random.PCG64(self.seed))
         self._noise_i = _NOISE_BLOCK
         self._tick = 0
@@ -397,7 +407,7 @@ class ArmPlant:
             tm = self._tau_hw
         if not _inputs_tick(tm, tu, td, self._lim, self._ctrl, self._qfrc, self._out):
             raise UserInputError("tau_motor, tau_muscle and tau_dist must be finite")
-        mujoco.mj_step(self.model, self.data, self._nsub)
+        self._physics_step()
         self._tick += 1
         self._read(self._noise_row() if self._noisy else 0, True)
         return self._out
@@ -425,3 +435,23 @@ class ArmPlant:
     ) -> ArmDynamics:
         """The controller's model with parametric error, see :func:`nominal_model`."""
         return nominal_model(error, seed, self.params, mode, q_ref)
+
+
+class ArmPlant(SimulatedArm):
+    """:class:`SimulatedArm` in MuJoCo: the reference plant and the runtime's sim backend.
+    ``model`` / ``data`` are the MuJoCo objects (``n_substeps`` ``mj_step`` per tick)."""
+
+    def _physics_init(self) -> None:
+        self.model = build_mjmodel(self.params)
+        self.data = mujoco.MjData(self.model)
+        # views of MjData (their memory is fixed for the data's lifetime)
+        d = self.data
+        self._qpos, self._qvel, self._ctrl, self._qfrc = d.qpos, d.qvel, d.ctrl, d.qfrc_applied
+
+    def _physics_reset(self, q: np.ndarray, q_human: np.ndarray) -> None:
+        mujoco.mj_resetData(self.model, self.data)
+        self._qpos[:3], self._qpos[3:] = q, q_human
+        mujoco.mj_forward(self.model, self.data)
+
+    def _physics_step(self) -> None:
+        mujoco.mj_step(self.model, self.data, self._nsub)

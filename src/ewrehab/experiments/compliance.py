@@ -33,7 +33,8 @@ import numpy as np
 from ..control.admittance import AdmittanceFilter, AdmittanceParams, VariableDampingParams
 from ..control.loop import CompliantLoop, TrajectorySource
 from ..plant.dynamics import PlantParams, realistic_params
-from ..plant.mujoco_arm import ArmPlant
+from ..plant.mujoco_arm import SimulatedArm
+from ..plant.twin import make_plant
 from ..control.types import JOINTS
 from ..fusion.chain import JOINT_CHANNELS, ChainConfig, robot_chain
 from ..sensing.emg_force import QuadraticForceModel
@@ -67,7 +68,7 @@ def session_ticks(subject: VirtualSubject, cycles: int) -> int:
     return int(round((subject.pulse_end_s(cycles) + 0.5) * subject.fs_hz))
 
 
-def calibrate_models(seed: int, joint: str, plant: ArmPlant, controller, cycles: int,
+def calibrate_models(seed: int, joint: str, plant: SimulatedArm, controller, cycles: int,
                      chain_config: ChainConfig, emd_s: float | None = None) -> dict[str, QuadraticForceModel]:
     """Isometric calibration: the robot holds the start pose; fit RMS -> measured force per muscle."""
     fs = 1.0 / plant.dt
@@ -143,7 +144,7 @@ def peak_jerk(log: SessionLog, joint: int, fs_hz: float) -> float:
 ADMITTANCE = AdmittanceParams(m_a=(0.2, 0.05, 0.05), b_a=(2.0, 0.8, 0.5))
 
 
-def run_configuration(seed: int, joint: str, plant: ArmPlant, controller, chain_config: ChainConfig,
+def run_configuration(seed: int, joint: str, plant: SimulatedArm, controller, chain_config: ChainConfig,
                       models: dict[str, QuadraticForceModel], cycles: int,
                       admittance: AdmittanceParams = ADMITTANCE, keep_log: bool = False,
                       emd_s: float | None = None) -> DelayResult:
@@ -185,13 +186,14 @@ class ComplianceResult:
 
 
 def lambda_sweep(controller, seed: int, cycles: int, emds_s: tuple[float, ...], gains: tuple[float, ...],
-                 plant_params: PlantParams, joint: str = "elbow") -> list[dict]:
+                 plant_params: PlantParams, joint: str = "elbow", plant_kind: str = "mujoco") -> list[dict]:
     """lambda of ``controller`` on ``joint`` for each simulated EMD (s) and fusion gain K, each
-    against its own reference (measured force only, same controller and subject)."""
+    against its own reference (measured force only, same controller and subject), on the plant
+    ``plant_kind`` (:func:`~ewrehab.plant.twin.make_plant`)."""
     base = ChainConfig(min_duration_ms=20.0)
     rows = []
     for emd in emds_s:
-        plant = ArmPlant(plant_params, seed=seed)
+        plant = make_plant(plant_params, seed, plant_kind)
         models = calibrate_models(seed, joint, plant, controller, cycles, base, emd)
         ref = run_configuration(seed, joint, plant, controller, base.model_copy(update={"gain": 1.0}), {}, cycles,
                                 emd_s=emd)
@@ -207,11 +209,11 @@ def run_compliance(controllers: dict, reference_controller, seed: int = 0, quick
                    gain: float | None = None,
                    plant_params: PlantParams | None = None, n_seeds: int = 2,
                    progress: Callable[[str], None] | None = None,
-                   advance: Callable[[float], None] | None = None) -> ComplianceResult:
+                   advance: Callable[[float], None] | None = None, plant_kind: str = "mujoco") -> ComplianceResult:
     """Table 3 for ``controllers`` (name -> controller, tuned) with the fused input, against the
     reference configuration (measured force only, ``reference_controller`` = PD), on the joints
     with an sEMG channel, over ``n_seeds`` subjects; then :func:`lambda_sweep` at the elbow.
-    ``gain`` None is the chain's default."""
+    ``gain`` None is the chain's default; ``plant_kind`` "mujoco" (default) or "twin"."""
     cycles = 4 if quick else 10
     seeds = tuple(seed + k for k in range(1 if quick else n_seeds))
     params = plant_params or realistic_params()
@@ -229,7 +231,7 @@ def run_compliance(controllers: dict, reference_controller, seed: int = 0, quick
     sessions = len(seeds) * len(LAMBDA_JOINTS) * (3 + len(controllers)) + len(emds) * (2 + len(gains))
     for s in seeds:
         for joint in LAMBDA_JOINTS:
-            plant = ArmPlant(params, seed=s)
+            plant = make_plant(params, s, plant_kind)
             models = calibrate_models(s, joint, plant, reference_controller, cycles, base)
             ref = run_configuration(s, joint, plant, reference_controller, base.model_copy(update={"gain": 1.0}), {},
                                     cycles)
@@ -260,7 +262,8 @@ def run_compliance(controllers: dict, reference_controller, seed: int = 0, quick
         a = np.asarray(v)
         vd_rows.append({"joint": joint, "damping": kind, "lambda": float(a[:, 0].mean()),
                         "peak_jerk_rad_s3": float(a[:, 1].mean())})
-    sweep = lambda_sweep(controllers.get("PD", reference_controller), seed, cycles, emds, gains, params)
+    sweep = lambda_sweep(controllers.get("PD", reference_controller), seed, cycles, emds, gains, params,
+                         plant_kind=plant_kind)
     if progress:
         progress("lambda against EMD and fusion gain")
     if advance:

@@ -34,7 +34,8 @@ from ..control.ipso import IPSO
 from ..control.limits import LoopLimits, loop_limits
 from ..control.loop import CompliantLoop, TrajectorySource
 from ..plant.dynamics import PlantParams, realistic_params
-from ..plant.mujoco_arm import ArmPlant
+from ..plant.mujoco_arm import SimulatedArm
+from ..plant.twin import make_plant
 from ..control.types import JOINTS
 from ..fusion.chain import ChainConfig, robot_chain
 from .session import SessionLog, run_session
@@ -101,7 +102,7 @@ RATE_REF_S = 0.01  # torque-rate normaliser: the full torque limit in 10 ms
 MODEL_ERROR = 0.2  # lumped model error of the controllers' nominal model
 
 
-def simulate_tracking(controller, scenario: Scenario, plant: ArmPlant) -> SessionLog:
+def simulate_tracking(controller, scenario: Scenario, plant: SimulatedArm) -> SessionLog:
     """One closed-loop run of ``controller`` on ``scenario``."""
     chain = robot_chain(ChainConfig(fs_hz=1.0 / plant.dt), plant.params.geometry)
     loop = CompliantLoop(chain, TrajectorySource(scenario.q, scenario.qd, scenario.qdd), controller, joint_channels={})
@@ -143,10 +144,11 @@ class TrackingCost:
     :data:`INFEASIBLE_COST` + violation outside the loop limits, ``inf`` when the run diverges."""
 
     def __init__(self, cls, model, scenario: Scenario, params: PlantParams, limits: LoopLimits,
-                 rate_weight: float, fixed: dict, seed: int) -> None:
+                 rate_weight: float, fixed: dict, seed: int, plant_kind: str = "mujoco") -> None:
         self.cls, self.model, self.scenario, self.params = cls, model, scenario, params
         self.limits, self.rate_weight, self.fixed, self.seed = limits, rate_weight, fixed, seed
-        self._plant: ArmPlant | None = None
+        self.plant_kind = plant_kind
+        self._plant: SimulatedArm | None = None
 
     def __getstate__(self) -> dict:
         return {**self.__dict__, "_plant": None}
@@ -160,7 +162,7 @@ class TrackingCost:
         if excess > 1e-9:
             return INFEASIBLE_COST + excess
         if self._plant is None:
-            self._plant = ArmPlant(self.params, seed=self.seed)
+            self._plant = make_plant(self.params, self.seed, self.plant_kind)
         try:
             log = simulate_tracking(ctl, self.scenario, self._plant)
         except FloatingPointError:
@@ -193,6 +195,7 @@ class Tuning:
     controllers: dict
     model: object
     plant_params: PlantParams
+    plant_kind: str = "mujoco"
 
     def spread(self, name: str) -> float:
         """(worst - best) / best final cost over the repeated tunings of ``name``."""
@@ -216,15 +219,16 @@ def tune_controllers(seed: int = 0, quick: bool = False, evals_per_gain: int = 4
                      rate_weight: float = 0.1, plant_params: PlantParams | None = None,
                      names: tuple[str, ...] | None = None, map_fn=None,
                      progress: Callable[[str], None] | None = None,
-                     advance: Callable[[float], None] | None = None) -> Tuning:
+                     advance: Callable[[float], None] | None = None, plant_kind: str = "mujoco") -> Tuning:
     """Tune every controller (``names``, default all of :data:`CONTROLLERS`) under the same limits
     and cost, ``tuner_seeds`` times from different tuner seeds; budgets ~ ``evals_per_gain`` x gains.
     ``map_fn`` evaluates a swarm (e.g. a process pool's ``map``); ``advance(fraction)`` is called
-    after every generation with the fraction of all runs it completed."""
+    after every generation with the fraction of all runs it completed. ``plant_kind`` "mujoco"
+    (default) or "twin" is the plant the costs run on."""
     if quick:
         evals_per_gain, tuner_seeds = 2, 1
     params = plant_params or realistic_params()
-    plant = ArmPlant(params, seed=seed)
+    plant = make_plant(params, seed, plant_kind)
     train = make_scenarios(1.0 / plant.dt, 1.0 if quick else 2.0, seeds=(), train_seed=seed)["train"][0]
     model = plant.nominal_model(MODEL_ERROR, seed=seed, mode="lumped", q_ref=Q0)
     limits = loop_limits(params, model, Q0)
@@ -243,7 +247,7 @@ def tune_controllers(seed: int = 0, quick: bool = False, evals_per_gain: int = 4
     for name in names:
         cls = CONTROLLERS[name]
         fixed = fixed_params(name, params)
-        cost = TrackingCost(cls, model, train, params, limits, rate_weight, fixed, seed)
+        cost = TrackingCost(cls, model, train, params, limits, rate_weight, fixed, seed, plant_kind)
         bounds = cls.tuning_bounds(limits)
         x0 = np.clip(cls(model=model, params=cls.Params(**fixed)).get_gains(), [b[0] for b in bounds],
                      [b[1] for b in bounds])
@@ -261,7 +265,7 @@ def tune_controllers(seed: int = 0, quick: bool = False, evals_per_gain: int = 4
                 progress(f"tuned {name} (tuner seed {t.tuner_seed}, {tuner.budget} runs): cost {t.cost:.4g}")
         budgets[name] = n_part * (n_iter + 1)
         controllers[name] = cost.controller(best.gains)
-    return Tuning(budgets, rate_weight, limits, tuned, controllers, model, params)
+    return Tuning(budgets, rate_weight, limits, tuned, controllers, model, params, plant_kind)
 
 
 @dataclass
@@ -296,7 +300,7 @@ def run_tracking(tuning: Tuning, seed: int = 0, quick: bool = False, n_seeds: in
         logs[name] = {}
         per = {k: [] for k in ("max", "mean", "rate", "hf", "sat")}
         for s, scen in zip(seeds, sc["fig11"]):
-            log = simulate_tracking(ctl, scen, ArmPlant(tuning.plant_params, seed=s))
+            log = simulate_tracking(ctl, scen, make_plant(tuning.plant_params, s, tuning.plant_kind))
             logs[name][scen.name] = log
             mx, mn = _errors(log)
             per["max"].append(mx)
@@ -312,7 +316,7 @@ def run_tracking(tuning: Tuning, seed: int = 0, quick: bool = False, n_seeds: in
                            "torque_rate_nm_s": float(st["rate"][0][j]), "hf_power_fraction": float(st["hf"][0][j]),
                            "saturated_fraction": float(st["sat"][0][j])})
         for scen in sc["fig10"]:
-            log = simulate_tracking(ctl, scen, ArmPlant(tuning.plant_params, seed=seed))
+            log = simulate_tracking(ctl, scen, make_plant(tuning.plant_params, seed, tuning.plant_kind))
             logs[name][scen.name] = log
             mx, mn = _errors(log)
             for j, joint in enumerate(JOINTS):

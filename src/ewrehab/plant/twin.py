@@ -30,10 +30,11 @@ import math
 import numpy as np
 from numba import njit
 
+from ..errors import UserInputError
 from .dynamics import D_ARM, N_DWS, N_DYN, PlantParams, _inertial_vector, _pack_dynamics, bias_into_ws, mass_into_ws
-from .mujoco_arm import _FRICTION_TIMECONST_S, SimulatedArm
+from .mujoco_arm import _FRICTION_TIMECONST_S, ArmPlant, SimulatedArm
 
-__all__ = ["TwinPlant", "pack_twin", "twin_step"]
+__all__ = ["PLANTS", "TwinPlant", "make_plant", "pack_twin", "twin_step"]
 
 _ROBOT_LINKS = (0, 1, 2, 3)  # robot elbow link, platform, ring, handle (dynamics._LINK_NAMES)
 _HUMAN_LINKS = (4, 5)  # human forearm, hand
@@ -254,3 +255,14 @@ class TwinPlant(SimulatedArm):
 
     def _physics_step(self) -> None:
         twin_step(self._tp, self._qpos, self._qvel, self._ctrl, self._qfrc, self._tws, self._dws)
+
+
+#: The plants a simulated session can run on: MuJoCo (the reference, the default) or the twin.
+PLANTS = {"mujoco": ArmPlant, "twin": TwinPlant}
+
+
+def make_plant(params: PlantParams | None = None, seed: int = 0, plant_kind: str = "mujoco") -> SimulatedArm:
+    """The simulated plant ``plant_kind`` (``"mujoco"`` or ``"twin"``) with ``params`` and noise ``seed``."""
+    if plant_kind not in PLANTS:
+        raise UserInputError(f"plant must be one of {', '.join(PLANTS)}, got {plant_kind!r}")
+    return PLANTS[plant_kind](params, seed=seed)

@@ -568,15 +568,10 @@ def main(argv: list[str] | None = None) -> None:
                       lambda i: ch_a.step(emg_log[i], f_sensor=f_sens[i], q=q_log[i]), group="sensing"))
     try:
         ch_b = robot_chain(cfg, geom, models.get("biceps")).fit_rest(rest["emg"], rest["f"], rest["q"])
-        head_b = ch_b._args()
-        ev = np.zeros((ch_b.n_fused, 3))
-        fm = np.zeros(ch_b.n_fused)
-        o_b = np.zeros(len(ch_b.step(emg_log[0], f_sensor=f_sens[0], q=q_log[0])))
-        ch_b.reset()
-        head_b = ch_b._args()
+        fb, ib, lay = ch_b.packed
         ck = chain_mod.chain_tick
-        v3.append(Variant("chain_tick kernel, preallocated",
-                          lambda i: ck(*head_b, ev, emg_log[i], f_sens[i], q_log[i], fm, True, o_b)))
+        v3.append(Variant("chain_tick kernel (packed arguments)",
+                          lambda i: ck(fb, ib, lay, emg_log[i], f_sens[i], q_log[i], True)))
         kernel_of["sensing"] = v3[-1].name
     except (AttributeError, TypeError) as exc:
         notes.append(f"chain kernel variant skipped: {exc!r}")

@@ -195,25 +195,24 @@ def time_interleaved(variants: list[Variant], rec, warm: int, n: int, chunk: int
 
 
 def raw_tick_call(chain: IntentionChain, entry_point: bool = False):
-    """``call(emg, f_sensor, q)`` running the njit ``chain_tick`` on the chain's own state arrays
-    with preallocated outputs, as a real-time loop would; with ``entry_point`` the compiled
-    overload is called directly, skipping numba's per-call argument-type dispatch."""
-    head = chain._args()
-    m = chain.n_fused
-    ev = np.zeros((m, 3))
-    out = np.empty(chain.layout["lever"].stop)  # the whole output vector of chain_tick
-    fm = np.zeros(m)
+    """``call(emg, f_sensor, q)`` running the njit ``chain_tick`` on the chain's packed buffers
+    (``IntentionChain.packed``: parameters, state, output vector), as a real-time loop would;
+    with ``entry_point`` the compiled overload is called directly, skipping numba's per-call
+    argument-type dispatch."""
+    fb, ib, lay = chain.packed
+    out = chain._tick_out  # the output vector chain_tick writes (a view of fb)
     fn = chain_mod.chain_tick
     if entry_point:
         z3 = np.zeros(3)
-        probe = head + (ev, z3, z3, z3, fm, True, out)
-        fn(*probe[:-1], out.copy())  # make sure the overload exists
+        probe = (fb, ib, lay, z3, z3, z3, True)
+        fn(*probe)  # make sure the overload exists
         chain.reset()
-        head = chain._args()
+        fb, ib, lay = chain.packed
+        out = chain._tick_out
         fn = fn.overloads[tuple(fn.typeof_pyval(a) for a in probe)].entry_point
 
     def call(e, f, q):
-        fn(*head, ev, e, f, q, fm, True, out)
+        fn(fb, ib, lay, e, f, q, True)
         return out
 
     return call

@@ -19,9 +19,12 @@ def as_float(x: Any, name: str) -> np.ndarray:
     return arr.astype(np.float64, copy=False)
 
 
+_F64 = np.dtype(np.float64)  # the native float64 descriptor numpy shares between arrays
+
+
 def vector(x: Any, n: int, name: str) -> np.ndarray:
     """One sample of ``n`` values: shape (n,) (or (1, n); a scalar when n = 1), float64, contiguous."""
-    if type(x) is np.ndarray and x.dtype == np.float64 and x.shape == (n,) and x.flags.c_contiguous:
+    if type(x) is np.ndarray and x.dtype is _F64 and x.shape == (n,) and x.flags.c_contiguous:
         return x  # the per-tick fast path
     arr = as_float(x, name)
     if arr.shape not in ((n,), (1, n)) and not (n == 1 and arr.ndim == 0):

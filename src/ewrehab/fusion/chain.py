@@ -141,18 +141,68 @@ ST_BAD_FORCE = 8  # the measured force was not finite: fused force 0 N, filter h
 C_CLAMPED, C_FALLBACK, C_PASS, C_BAD_FORCE = range(4)
 
 
-@njit(cache=True, nogil=True)
-def chain_tick(sos, zi, env_kind, rms_buf, rms_st, emg_lim, hold_n, emg_hold, seg_on, seg_par, seg_buf, seg_mast, seg_st,
-               coef, term_emg, term_ch, term_sign, term_lim, ft_par, ch_row, ch_lever, ch_cover,
-               kf_q, kf_r, kf_st, f_prev, int_par, int_st, cnt_emg, cnt_ch, ev,
-               emg, f_sensor, q, f_meas_in, use_sensor, out):
-    """One sample through the whole chain; all state arrays are updated in place.
+# The chain's arrays, parameters and state, packed into one float64 and one int64 buffer so that
+# a tick is one kernel call with a few arguments (numba's per-call dispatch costs about 50 ns per
+# argument; the chain has some 30 arrays). ``lay`` (N_SLOTS, 4) holds each slot's offset into its
+# buffer and up to three dimensions. Float slots:
+(F_SOS, F_ZI, F_RMS_BUF, F_RMS_ST, F_SEG_PAR, F_SEG_BUF, F_SEG_MAST, F_SEG_ST, F_COEF, F_TERM_SIGN, F_TERM_LIM,
+ F_FT_PAR, F_CH_LEVER, F_KF_Q, F_KF_R, F_KF_ST, F_F_PREV, F_INT_PAR, F_INT_ST, F_SCALARS, F_SCRATCH, F_EV, F_OUT,
+ F_FMEAS) = range(24)
+# int slots:
+I_EMG_HOLD, I_CNT_EMG, I_CNT_CH, I_TERM_EMG, I_TERM_CH, I_CH_ROW, I_CH_COVER, I_SCALARS, I_STATUS = range(24, 33)
+N_SLOTS = 33
+# F_SCALARS: the sEMG limit (V); I_SCALARS: envelope kind, hold samples, segments on (0/1);
+# F_SCRATCH: tau (3), T (3, 3), R_S (3, 3), O->P' (3), a zero f_sensor (3); I_STATUS: per fused
+# channel status bits; F_EV (m, 3), F_OUT and F_FMEAS (m, zeros): chain_tick's event rows, output
+# vector and the measured force it reads when it reads the sensor instead.
+N_FSCRATCH = 27
 
-    ``out`` = [emg_filtered (k), rms (k), active (k), f_emg (m), f_meas (m), fused (m), intent (m),
-    emg_flag (k), status (m), lever (m)];
-    ``ev`` (m, 3) receives each channel's intention event of this sample. Returns flags:
-    bit 0 set if an intention event occurred, bit 1 if an active segment was completed.
-    """
+
+def pack_slots(float_slots: list[np.ndarray], int_slots: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray,
+                                                                                   np.ndarray, list[np.ndarray]]:
+    """(float buffer, int buffer, layout, views): the arrays copied into one buffer per dtype, in
+    slot order (``F_*`` then ``I_*``), and each slot as a view of its buffer with its shape."""
+    lay = np.zeros((N_SLOTS, 4), dtype=np.int64)
+    bufs, views = [], []
+    for first, slots, dtype in ((0, float_slots, np.float64), (len(float_slots), int_slots, np.int64)):
+        sizes = [a.size for a in slots]
+        buf = np.zeros(max(1, sum(sizes)), dtype=dtype)
+        o = 0
+        for i, a in enumerate(slots):
+            lay[first + i, 0] = o
+            lay[first + i, 1:1 + a.ndim] = a.shape
+            v = buf[o:o + a.size].reshape(a.shape)
+            v[...] = a
+            views.append(v)
+            o += a.size
+        bufs.append(buf)
+    return bufs[0], bufs[1], lay, views
+
+
+@njit(cache=True, nogil=True)
+def _v1(buf, lay, s):
+    o = lay[s, 0]
+    return buf[o:o + lay[s, 1]]
+
+
+@njit(cache=True, nogil=True)
+def _v2(buf, lay, s):
+    o = lay[s, 0]
+    return buf[o:o + lay[s, 1] * lay[s, 2]].reshape((lay[s, 1], lay[s, 2]))
+
+
+@njit(cache=True, nogil=True)
+def _v3(buf, lay, s):
+    o = lay[s, 0]
+    return buf[o:o + lay[s, 1] * lay[s, 2] * lay[s, 3]].reshape((lay[s, 1], lay[s, 2], lay[s, 3]))
+
+
+@njit(cache=True, nogil=True)
+def _tick(sos, zi, env_kind, rms_buf, rms_st, emg_lim, hold_n, emg_hold, seg_on, seg_par, seg_buf, seg_mast, seg_st,
+          coef, term_emg, term_ch, term_sign, term_lim, ft_par, ch_row, ch_lever, ch_cover,
+          kf_q, kf_r, kf_st, f_prev, int_par, int_st, cnt_emg, cnt_ch, scratch, status, ev,
+          emg, f_sensor, q, f_meas_in, use_sensor, out):
+    """:func:`chain_tick` on the unpacked arrays (``scratch`` (N_FSCRATCH,), ``status`` (m,) int)."""
     flags = 0
     k = emg.shape[0]
     m = f_meas_in.shape[0]
@@ -179,11 +229,13 @@ def chain_tick(sos, zi, env_kind, rms_buf, rms_st, emg_lim, hold_n, emg_hold, se
                 flags |= 2
         else:
             out[o_act + c] = 0.0
-    tau = np.zeros(3)
+    tau = scratch[0:3]
+    for r in range(3):
+        tau[r] = 0.0
     if use_sensor:
         force_torque_tick(ft_par, f_sensor, q, tau)
-    status = np.zeros(m, dtype=np.int64)
     for j in range(m):
+        status[j] = 0
         out[o_fe + j] = 0.0
     for t in range(term_emg.shape[0]):
         j = term_ch[t]
@@ -196,10 +248,8 @@ def chain_tick(sos, zi, env_kind, rms_buf, rms_st, emg_lim, hold_n, emg_hold, se
     for j in range(m):
         lever = ch_lever[j]
         if lever <= 0.0:
-            T = np.empty((3, 3))
-            RS = np.empty((3, 3))
-            opp = np.empty(3)
-            pose_into(ft_par, q, T, RS, opp)
+            opp = scratch[21:24]
+            pose_into(ft_par, q, scratch[3:12].reshape((3, 3)), scratch[12:21].reshape((3, 3)), opp)
             lever = math.hypot(opp[1], opp[2])
         out[o_lv + j] = lever
         fm = tau[ch_row[j]] / lever if use_sensor else f_meas_in[j]
@@ -238,11 +288,42 @@ def chain_tick(sos, zi, env_kind, rms_buf, rms_st, emg_lim, hold_n, emg_hold, se
 
 
 @njit(cache=True, nogil=True)
-def chain_block(sos, zi, env_kind, rms_buf, rms_st, emg_lim, hold_n, emg_hold, seg_on, seg_par, seg_buf, seg_mast, seg_st,
-                coef, term_emg, term_ch, term_sign, term_lim, ft_par, ch_row, ch_lever, ch_cover,
-                kf_q, kf_r, kf_st, f_prev, int_par, int_st, cnt_emg, cnt_ch,
-                emg, f_sensor, q, f_meas, use_sensor, out, events, segs, counts):
-    """:func:`chain_tick` over n samples.
+def _unpacked(fb, ib, lay):
+    """The chain's arrays as views of the packed buffers, in :func:`_tick`'s argument order up to ``status``."""
+    isc = _v1(ib, lay, I_SCALARS)
+    return (_v2(fb, lay, F_SOS), _v3(fb, lay, F_ZI), isc[0], _v2(fb, lay, F_RMS_BUF), _v2(fb, lay, F_RMS_ST),
+            fb[lay[F_SCALARS, 0]], isc[1], _v1(ib, lay, I_EMG_HOLD), isc[2] != 0, _v2(fb, lay, F_SEG_PAR),
+            _v2(fb, lay, F_SEG_BUF), _v2(fb, lay, F_SEG_MAST), _v2(fb, lay, F_SEG_ST), _v2(fb, lay, F_COEF),
+            _v1(ib, lay, I_TERM_EMG), _v1(ib, lay, I_TERM_CH), _v1(fb, lay, F_TERM_SIGN),
+            _v2(fb, lay, F_TERM_LIM), _v1(fb, lay, F_FT_PAR), _v1(ib, lay, I_CH_ROW), _v1(fb, lay, F_CH_LEVER),
+            _v1(ib, lay, I_CH_COVER), _v1(fb, lay, F_KF_Q), _v1(fb, lay, F_KF_R), _v2(fb, lay, F_KF_ST),
+            _v1(fb, lay, F_F_PREV), _v2(fb, lay, F_INT_PAR), _v2(fb, lay, F_INT_ST), _v1(ib, lay, I_CNT_EMG),
+            _v2(ib, lay, I_CNT_CH), _v1(fb, lay, F_SCRATCH), _v1(ib, lay, I_STATUS))
+
+
+@njit(cache=True, nogil=True)
+def chain_tick(fb, ib, lay, emg, f_in, q, use_sensor):
+    """One sample through the whole chain, its arrays packed in ``fb`` / ``ib`` (:func:`pack_slots`,
+    layout ``lay``); all state is updated in place. ``f_in`` is the sensor force (3,) N when
+    ``use_sensor`` (at joint angles ``q`` (3,) rad), else the measured forces (m,) N.
+
+    The output vector (slot ``F_OUT``) = [emg_filtered (k), rms (k), active (k), f_emg (m),
+    f_meas (m), fused (m), intent (m), emg_flag (k), status (m), lever (m)]; the event rows
+    (``F_EV``, (m, 3)) receive each channel's intention event of this sample. Returns flags:
+    bit 0 set if an intention event occurred, bit 1 if an active segment was completed.
+    """
+    scratch = _v1(fb, lay, F_SCRATCH)
+    if use_sensor:
+        f_sensor, f_meas = f_in, _v1(fb, lay, F_FMEAS)
+    else:
+        f_sensor, f_meas = scratch[24:27], f_in
+    return _tick(*_unpacked(fb, ib, lay), _v2(fb, lay, F_EV), emg, f_sensor, q, f_meas, use_sensor,
+                 _v1(fb, lay, F_OUT))
+
+
+@njit(cache=True, nogil=True)
+def chain_block(fb, ib, lay, emg, f_sensor, q, f_meas, use_sensor, out, events, segs, counts):
+    """:func:`chain_tick` over n samples (the buffers unpacked once), rows of ``out`` its output vectors.
 
     ``events`` rows are [channel, code, direction, crossing index] and ``segs`` rows
     [sEMG channel, start index, end index] (indices count from reset); ``counts`` receives
@@ -253,11 +334,10 @@ def chain_block(sos, zi, env_kind, rms_buf, rms_st, emg_lim, hold_n, emg_hold, s
     ev = np.zeros((m, 3))
     n_ev = 0
     n_seg = 0
+    arrays = _unpacked(fb, ib, lay)
+    seg_st = _v2(fb, lay, F_SEG_ST)
     for i in range(emg.shape[0]):
-        flags = chain_tick(sos, zi, env_kind, rms_buf, rms_st, emg_lim, hold_n, emg_hold, seg_on, seg_par, seg_buf, seg_mast,
-                           seg_st, coef, term_emg, term_ch, term_sign, term_lim, ft_par, ch_row, ch_lever, ch_cover,
-                           kf_q, kf_r, kf_st, f_prev, int_par, int_st, cnt_emg, cnt_ch, ev,
-                           emg[i], f_sensor[i], q[i], f_meas[i], use_sensor, out[i])
+        flags = _tick(*arrays, ev, emg[i], f_sensor[i], q[i], f_meas[i], use_sensor, out[i])
         if flags & 1:
             for j in range(m):
                 if ev[j, 0] != 0.0:
@@ -411,12 +491,8 @@ class IntentionChain:
         self.int_st = np.vstack([d.state for d in self.detectors])
         self.events: list[list[IntentEvent]] = [[] for _ in range(m)]
         self.segments: list[list[tuple[float, float]]] = [[] for _ in range(k)]
-        # preallocated per-tick buffers for :meth:`step`
-        self._tick_out = np.zeros(self.layout["lever"].stop)
-        self._tick_ev = np.zeros((m, 3))
-        self._tick_fm = np.zeros(m)
         self._tick_zero3 = np.zeros(3)
-        self._tick_args = self._args()
+        self._pack()  # also :meth:`step`'s output and event buffers
 
     @property
     def counts(self) -> dict[str, list[int]]:
@@ -429,13 +505,23 @@ class IntentionChain:
                 "fallback": ch[:, C_FALLBACK].tolist(), "pass_through": ch[:, C_PASS].tolist(),
                 "bad_force": ch[:, C_BAD_FORCE].tolist()}
 
-    def _args(self):
-        return (self.sos, self.zi, self.env_kind, self.rms_buf, self.rms_st, self.config.emg_limit_v, self.rms_n, self.emg_hold,
-                self.segmenters is not None, self.seg_par,
-                self.seg_buf, self.seg_mast, self.seg_st, self.coef, self.term_emg, self.term_ch,
-                self.term_sign, self.term_lim, self.ft_par, self.ch_row, self.ch_lever, self.ch_cover,
-                self.kf_q, self.kf_r, self.kf_st, self.f_prev,
-                self.int_par, self.int_st, self.cnt_emg, self.cnt_ch)
+    def _pack(self) -> None:
+        """Pack the parameters and the (fresh) state into :func:`pack_slots`' buffers and rebind
+        each attribute to its view there, so the kernels and the attributes share memory."""
+        c, m = self.config, self.n_fused
+        floats = [self.sos, self.zi, self.rms_buf, self.rms_st, self.seg_par, self.seg_buf, self.seg_mast, self.seg_st,
+                  self.coef, self.term_sign, self.term_lim, self.ft_par, self.ch_lever, self.kf_q, self.kf_r,
+                  self.kf_st, self.f_prev, self.int_par, self.int_st, np.array([c.emg_limit_v]),
+                  np.zeros(N_FSCRATCH), np.zeros((m, 3)), np.zeros(self.layout["lever"].stop), np.zeros(m)]
+        ints = [self.emg_hold, self.cnt_emg, self.cnt_ch, self.term_emg, self.term_ch, self.ch_row, self.ch_cover,
+                np.array([self.env_kind, self.rms_n, self.segmenters is not None], dtype=np.int64),
+                np.zeros(m, dtype=np.int64)]
+        fb, ib, lay, views = pack_slots(floats, ints)
+        (self.sos, self.zi, self.rms_buf, self.rms_st, self.seg_par, self.seg_buf, self.seg_mast, self.seg_st,
+         self.coef, self.term_sign, self.term_lim, self.ft_par, self.ch_lever, self.kf_q, self.kf_r, self.kf_st,
+         self.f_prev, self.int_par, self.int_st, _, _, self._tick_ev, self._tick_out, _, self.emg_hold, self.cnt_emg,
+         self.cnt_ch, self.term_emg, self.term_ch, self.ch_row, self.ch_cover, _, _) = views
+        self.packed = (fb, ib, lay)
 
     def process_block(self, emg: np.ndarray, f_measured: np.ndarray | None = None,
                       f_sensor: np.ndarray | None = None, q: np.ndarray | None = None) -> ChainOutput:
@@ -462,7 +548,7 @@ class IntentionChain:
         rows = np.empty((n * m, 4))
         segs = np.empty((n * k if self.segmenters is not None else 0, 3))
         counts = np.zeros(2, dtype=np.int64)
-        chain_block(*self._args(), emg2, fs, qq, fm, use_sensor, out, rows, segs, counts)
+        chain_block(*self.packed, emg2, fs, qq, fm, use_sensor, out, rows, segs, counts)
         fs_hz = self.config.fs_hz
         new: list[list[IntentEvent]] = [[] for _ in range(m)]
         for j, code, d, idx in rows[:counts[0]]:
@@ -488,19 +574,16 @@ class IntentionChain:
         reused by the next call, so copy what you keep. Events and segments are collected as
         in :meth:`process_block`. Shapes are checked before the kernel runs.
         """
-        use_sensor = f_sensor is not None
-        if use_sensor:
-            fs = vector(f_sensor, 3, "f_sensor")
-            qq = self._tick_zero3 if q is None else vector(q, 3, "q")
-            fm = self._tick_fm
+        fb, ib, lay = self.packed
+        e = vector(emg, self.n_emg, "emg")
+        if f_sensor is not None:
+            flags = chain_tick(fb, ib, lay, e, vector(f_sensor, 3, "f_sensor"),
+                               self._tick_zero3 if q is None else vector(q, 3, "q"), True)
         elif f_measured is not None:
-            fs = qq = self._tick_zero3
-            fm = vector(f_measured, self.n_fused, "f_measured")
+            flags = chain_tick(fb, ib, lay, e, vector(f_measured, self.n_fused, "f_measured"), self._tick_zero3, False)
         else:
             raise UserInputError("give either the measured force or the force-sensor reading")
         ev = self._tick_ev
-        flags = chain_tick(*self._tick_args, ev, vector(emg, self.n_emg, "emg"), fs, qq, fm, use_sensor,
-                           self._tick_out)
         if flags:
             fs_hz = self.config.fs_hz
             if flags & 1:

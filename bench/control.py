@@ -47,6 +47,7 @@ from ewrehab.control.fuzzy_pid import AFPID
 from ewrehab.control.loop import CompliantLoop, deadband_torque, interaction_tick
 from ewrehab.plant.dynamics import PlantParams
 from ewrehab.plant.mujoco_arm import O_CUFF, O_F, O_Q, O_QD, O_QDT, O_QT, O_TAU, ArmPlant
+from ewrehab.plant.twin import TwinPlant
 from ewrehab.control.types import JointState, Reference
 from ewrehab.experiments import compliance as comp
 from ewrehab.experiments.session import SessionLog, run_session
@@ -87,6 +88,22 @@ def make_desmc_block():
 
     return desmc_block
 
+
+def make_twin_block():
+    """An njit loop of the compiled twin's plant tick (input saturation, ``twin_step``, outputs
+    and sensor) over n rows of motor and muscle torques: what the plant costs in a fused kernel."""
+    from ewrehab.plant import mujoco_arm as arm_mod, twin as twin_mod
+    inputs, step, outputs = arm_mod._inputs_tick, twin_mod.twin_step, arm_mod._outputs_tick
+
+    @numba.njit(cache=False)
+    def twin_block(tp, spar, lim, qpos, qvel, ctrl, qfrc, ws, dws, sws, noise, TM, TU, out):
+        zero = np.zeros(3)
+        for i in range(TM.shape[0]):
+            inputs(TM[i], TU[i], zero, lim, ctrl, qfrc, out)
+            step(tp, qpos, qvel, ctrl, qfrc, ws, dws)
+            outputs(spar, qpos, qvel, noise, 0, sws, out)
+
+    return twin_block
 
 
 # --- environment ------------------------------------------------------------------------------
@@ -693,6 +710,21 @@ def main(argv: list[str] | None = None) -> None:
             desmc_note = f"; DE-SMC block vs DESMC.update max |d u| {np.abs(ref_u - U[:len(ref_u)]).max():.1e} N m"
     except Exception as exc:  # noqa: BLE001 - a what-if row; the rest of the report stands
         notes.append(f"DE-SMC block skipped: {exc!r}")
+    twin_us = None
+    try:
+        tb = make_twin_block()
+        tp_ = TwinPlant(pp, seed=args.seed)
+        TM, TU = np.ascontiguousarray(log.tau_cmd), np.ascontiguousarray(log.tau_muscle)
+
+        def twin_all():
+            tp_.reset(log.q[0])
+            tb(tp_._tp, tp_._spar, tp_._lim, tp_._qpos, tp_._qvel, tp_._ctrl, tp_._qfrc, tp_._tws, tp_._dws, tp_._ws,
+               tp_._noise, TM, TU, tp_._out)
+
+        twin_all()
+        twin_us = best_of(twin_all, reps) / n * 1e6
+    except Exception as exc:  # noqa: BLE001 - a what-if row; the rest of the report stands
+        notes.append(f"twin block skipped: {exc!r}")
     mj = med3[kernel_of["plant"]] - floor
     mj1 = med3["what-if: mujoco.mj_step(model, data, 1), one substep"] - floor
     print(f"\n  compute per tick without per-call dispatch (block forms over the {n} session rows, best of {reps}, "
@@ -704,6 +736,11 @@ def main(argv: list[str] | None = None) -> None:
     for label, us in ((f"{nsub} substeps", mj + comp_us), ("1 substep", mj1 + comp_us)):
         print(f"    one fused kernel + mj_step ({label}): {us:5.1f} us per tick -> RTF <= {1e6 / (us * fs):.0f} "
               f"(plus the loop and one dispatch)")
+    if twin_us is not None:
+        print(f"    {'twin plant':11s} {twin_us:6.2f} us  njit loop: input saturation + twin_step + outputs (bench), "
+              f"the logged torques open loop")
+        print(f"    one fused kernel with the twin: {twin_us + comp_us:5.1f} us per tick -> "
+              f"RTF <= {1e6 / ((twin_us + comp_us) * fs):.0f} (the RTF >= 1000 target needs <= 1 us)")
     print(f"\ntotal {time.perf_counter() - t_start:.1f} s; {load_note()} at end (this run adds ~1; more means other "
           f"processes shared the {os.cpu_count()} CPUs and inflated the timings)")
 

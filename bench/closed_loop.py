@@ -8,7 +8,7 @@ with the same plant and controller written for python-control and for scipy, in 
    experiments' plant (``realistic_params``: encoders, drive, sensor noise and drift), timed end
    to end through ``run_session`` on ``ArmPlant`` (MuJoCo) and on ``TwinPlant``, interleaved,
    best of ``--repeats``. Both logs are compared.
-2. The same plant and controller in four frameworks, on the same work: the ideal plant (no
+2. The same plant and controller in five forms, on the same work: the ideal plant (no
    hardware, no noise) tracking a prescribed reference under the PD controller with gravity
    compensation on the nominal model (``PD.update``'s kernel ``pd_arm_tick``), with a muscle
    torque on the human arm, for ``--ode-seconds``:
@@ -126,7 +126,7 @@ def bench_sessions(seconds: float, repeats: int, seed: int) -> None:
           f"{100 * np.mean(a.intent_dir == b.intent_dir):.2f}% of ticks")
 
 
-# --- 2. the same plant and controller in four frameworks -------------------------------------------
+# --- 2. the same plant and controller in five forms -------------------------------------------
 
 
 @numba.njit(cache=False)
@@ -253,7 +253,7 @@ class Work:
 def bench_frameworks(seconds: float, repeats: int, seed: int) -> None:
     w = Work(seconds, seed)
     sim_s = w.n * w.dt
-    print(f"\n2. The same plant and controller in four frameworks: {sim_s:g} simulated s of PD tracking at "
+    print(f"\n2. The same plant and controller in five forms: {sim_s:g} simulated s of PD tracking at "
           f"{w.pp.fs_hz:g} Hz (ideal plant), muscle torque on the arm; solve_ivp RK45 rtol {RTOL:g} atol {ATOL:g}; "
           f"best of {repeats} (the slow ODE variants: of 1)")
     short = Work(0.05, seed)  # warm every path (numba compiles, python-control builds)

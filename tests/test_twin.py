@@ -11,7 +11,7 @@ from ewrehab.errors import UserInputError
 from ewrehab.plant.dynamics import N_DWS, ArmDynamics, PlantParams, bias_into_ws, coriolis_into, gravity_into, \
     realistic_params
 from ewrehab.plant.mujoco_arm import O_F, O_Q, O_QDH, O_QDT, O_QH, O_QT, ArmPlant
-from ewrehab.plant.twin import TwinPlant
+from ewrehab.plant.twin import TwinPlant, make_plant
 
 #: Stated agreement of the twin with MuJoCo over the 4 s excitation below (docs/plant.md): joint
 #: angles within 0.2 deg (robot and human); velocities within 1 % of their peak 99 % of the time
@@ -94,3 +94,10 @@ def test_twin_is_seeded_and_checks_its_inputs_like_the_mujoco_plant():
         plant.step(np.array([np.nan, 0.0, 0.0]), np.zeros(3))
     with pytest.raises(UserInputError):
         TwinPlant(p, seed=-1)
+
+
+def test_make_plant_builds_either_plant_and_refuses_others():
+    assert type(make_plant(PlantParams(), 1, "mujoco")) is ArmPlant
+    assert type(make_plant(PlantParams(), 1, "twin")) is TwinPlant
+    with pytest.raises(UserInputError, match="plant must be one of"):
+        make_plant(PlantParams(), 1, "bullet")

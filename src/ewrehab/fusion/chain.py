@@ -480,6 +480,11 @@ class IntentionChain:
         gained = {key: [a - b for a, b in zip(v, before[key])] for key, v in self.counts.items()}
         return ChainOutput(**cols, events=new, counts=gained)
 
+    @property
+    def last_output(self) -> np.ndarray:
+        """The output vector of the last :meth:`step` (the buffer it returns; :attr:`layout` slices it)."""
+        return self._tick_out
+
     def step(self, emg: np.ndarray, f_measured: np.ndarray | None = None,
              f_sensor: np.ndarray | None = None, q: np.ndarray | None = None) -> np.ndarray:
         """One tick through :func:`chain_tick` (the kernel :meth:`process_block` loops).

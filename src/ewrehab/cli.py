@@ -460,3 +460,6 @@ from . import cli_sweep  # noqa: E402,F401  (registers `ewrehab sweep`)
 from .cli_sessions import register as _register_sessions  # noqa: E402
 
 _register_sessions(app, user_errors)
+from .cli_console import register as _register_console  # noqa: E402
+
+_register_console(app, user_errors)

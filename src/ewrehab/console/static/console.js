@@ -1,0 +1,211 @@
+// The console's scripts: one file, no framework. Texts come from window.MSG (the message catalogue).
+"use strict";
+const M = (key, vals) => {
+  const [sec, name] = key.split(".");
+  let s = (window.MSG[sec] || {})[name] || key;
+  for (const [k, v] of Object.entries(vals || {})) s = s.split("{" + k + "}").join(v);
+  return s;
+};
+
+function ewBanner(text, bad) {
+  const b = document.getElementById("banner");
+  b.textContent = text;
+  b.className = "banner" + (bad ? " bad" : "");
+  b.hidden = false;
+}
+
+async function ewPost(url, body) {
+  const r = await fetch(url, {method: "POST", headers: {"Content-Type": "application/json"},
+                              body: JSON.stringify(body || {})});
+  let data = {};
+  try { data = await r.json(); } catch (e) { data = {message: r.statusText}; }
+  if (!r.ok) { ewBanner(data.message || r.statusText, true); throw new Error(data.message); }
+  return data;
+}
+
+// ---------------------------------------------------------------- e-stop (every page)
+window.ewEstopT0 = null;
+window.ewEstopResult = null;
+async function ewEstop() {
+  window.ewEstopT0 = performance.now();
+  window.ewEstopResult = null;
+  try {
+    const d = await ewPost("/api/session/estop");
+    ewBanner(d.message, true);
+  } catch (e) { window.ewEstopT0 = null; }
+}
+
+function ewBadge(state, textv) {
+  const b = document.getElementById("state-badge");
+  if (!b) return;
+  b.textContent = textv;
+  b.className = "badge st-" + state;
+}
+
+async function ewPollStatus() {
+  try {
+    const r = await fetch("/api/status");
+    const d = await r.json();
+    ewBadge(d.state, d.text);
+  } catch (e) { ewBadge("none", "?"); }
+}
+
+// ---------------------------------------------------------------- patients
+function ewGenerateId() {
+  const a = new Uint8Array(3);
+  crypto.getRandomValues(a);
+  document.getElementById("new-id").value = "P-" + Array.from(a, x => x.toString(16).padStart(2, "0")).join("");
+}
+async function ewCreatePatient() {
+  const id = document.getElementById("new-id").value.trim();
+  await ewPost("/api/patients", {id});
+  location.reload();
+}
+async function ewSelect(id) { await ewPost("/api/patients/" + encodeURIComponent(id) + "/select"); location.reload(); }
+async function ewArchive(id, archived) {
+  await ewPost("/api/patients/" + encodeURIComponent(id) + "/archive", {archived});
+  location.reload();
+}
+
+// ---------------------------------------------------------------- setup
+function ewJoint() {
+  const f = document.getElementById("setup");
+  if (!f) return;
+  const j = f.querySelector("input[name=joint]:checked").value;
+  const pj = window.PER_JOINT[j], rb = window.RANGE_BOUNDS[j];
+  for (const k of ["admittance_m", "admittance_b", "resist_nm"]) f.elements[k].value = pj[k];
+  for (const [k, v] of [["range_lo_deg", pj.range[0]], ["range_hi_deg", pj.range[1]]]) {
+    f.elements[k].value = v; f.elements[k].min = rb[0]; f.elements[k].max = rb[1];
+  }
+}
+async function ewStart() {
+  const f = document.getElementById("setup");
+  const body = {joint: f.querySelector("input[name=joint]:checked").value,
+                mode: f.querySelector("input[name=mode]:checked").value};
+  for (const el of f.querySelectorAll("input[type=number]")) {
+    if (el.value !== "") body[el.name] = Number(el.value);
+  }
+  const btn = document.getElementById("start");
+  btn.disabled = true;
+  ewBanner(M("setup.starting"), false);
+  try {
+    await ewPost("/api/session", body);
+    location.href = "/live";
+  } catch (e) { btn.disabled = false; }
+}
+
+// ---------------------------------------------------------------- live
+async function ewCommand(cmd) {
+  try { const d = await ewPost("/api/session/" + cmd); ewBanner(d.message, false); } catch (e) { /* shown */ }
+}
+
+function ewPlot(el, series, height, bands) {
+  series[0] = {label: M("live.time")};
+  const opts = {width: el.clientWidth || 800, height, series, legend: {show: true, live: false},
+                scales: {x: {time: false}}, axes: [{label: M("live.time")}, {}], cursor: {show: false}, bands};
+  return new uPlot(opts, series.map(() => []), el);
+}
+
+function ewLive(hz) {
+  const span = 10.0;  // seconds shown
+  const n = Math.ceil(span * hz) + 4;
+  const cols = {t: [], force: [], fused: [], bandHi: [], bandLo: [], intent: [], q: [], qref: []};
+  const fp = ewPlot(document.getElementById("plot-force"), [
+    {},
+    {label: M("live.measured"), stroke: "#1f77b4", width: 2},
+    {label: M("live.fused"), stroke: "#d62728", width: 3},
+    {label: M("live.band"), stroke: "#999", dash: [6, 6]},
+    {label: "−", stroke: "#999", dash: [6, 6]},
+    {label: M("live.intention"), stroke: "#2ca02c", width: 0, points: {show: true, size: 14, fill: "#2ca02c"}},
+  ], 250, [{series: [3, 4], fill: "rgba(120,120,120,0.12)"}]);
+  const ap = ewPlot(document.getElementById("plot-angle"), [
+    {},
+    {label: M("live.angle_q"), stroke: "#1f77b4", width: 3},
+    {label: M("live.target"), stroke: "#ff7f0e", width: 2, dash: [8, 4]},
+  ], 250, []);
+  let lastEvents = null, frames = 0, lastT = null, sid = null;
+  window.ewLiveFrames = () => frames;
+  window.ewLiveLastT = () => lastT;
+  const $ = id => document.getElementById(id);
+  function push(d) {
+    const ev = d.intent_events;
+    const mark = (lastEvents !== null && ev > lastEvents) ? d.fused : null;
+    lastEvents = ev;
+    const row = {t: d.t, force: d.force, fused: d.fused, bandHi: d.band_n, bandLo: -d.band_n, intent: mark,
+                 q: d.q, qref: d.q_ref};
+    for (const k in cols) { cols[k].push(row[k]); if (cols[k].length > n) cols[k].shift(); }
+    fp.setData([cols.t, cols.force, cols.fused, cols.bandHi, cols.bandLo, cols.intent]);
+    ap.setData([cols.t, cols.q, cols.qref]);
+  }
+  function show(d) {
+    ewBadge(d.state, d.state_text);
+    $("live-state").textContent = d.state_text;
+    if (d.state === "none") return;
+    if (d.session_id !== sid) { sid = d.session_id; for (const k in cols) cols[k].length = 0; lastEvents = null; }
+    $("live-reps").textContent = d.reps_target ? d.reps + " / " + d.reps_target : d.reps;
+    $("live-time").textContent = d.t.toFixed(1);
+    $("live-fault").textContent = d.faults || M("live.no_fault");
+    $("live-fault").className = d.faults ? "bad" : "";
+    $("live-warn").textContent = d.warnings || M("live.no_fault");
+    $("live-env").textContent = d.env_uv.map(x => x.toFixed(0)).join(" / ");
+    $("live-loop").textContent = M("live.loop_text", {err_us: d.period_err_us.toFixed(0), overruns: d.overruns});
+    $("pause").disabled = d.state !== "training";
+    $("resume").disabled = d.state !== "paused";
+    $("stop").disabled = d.ended || d.state === "stopped" || d.state === "fault";
+    if (d.t !== lastT && !d.ended) { push(d); frames++; lastT = d.t; }
+    if (d.time_to_stop_ms !== null && window.ewEstopT0 !== null && !window.ewEstopResult) {
+      window.ewEstopResult = {browser_ms: performance.now() - window.ewEstopT0, supervisor_ms: d.time_to_stop_ms};
+      ewBanner(M("app.estop_done", {browser_ms: window.ewEstopResult.browser_ms.toFixed(0),
+                                      supervisor_ms: d.time_to_stop_ms.toFixed(1)}), true);
+    }
+    const box = $("live-stop");
+    if (d.summary) {
+      box.hidden = false;
+      box.textContent = M("live.ended", {state: M("state." + d.summary.state), reason: d.summary.reason});
+      $("rate").hidden = false;
+      $("rate").href = "/after/" + d.session_id;
+    }
+  }
+  function connect() {
+    const ws = new WebSocket((location.protocol === "https:" ? "wss://" : "ws://") + location.host + "/ws");
+    let hb = null;
+    ws.onopen = () => { hb = setInterval(() => ws.send("hb"), 500); };
+    ws.onmessage = e => show(JSON.parse(e.data));
+    ws.onclose = () => { clearInterval(hb); ewBadge("none", "…"); setTimeout(connect, 1000); };
+  }
+  connect();
+}
+
+// ---------------------------------------------------------------- after the session
+async function ewRate(sid) {
+  const f = document.getElementById("rating");
+  const body = {};
+  for (const k of ["comfort", "resistance", "fatigue"]) {
+    const el = f.querySelector("input[name=" + k + "]:checked");
+    body[k] = el ? Number(el.value) : null;
+  }
+  const d = await ewPost("/api/sessions/" + sid + "/rating", body);
+  ewBanner(d.message, false);
+}
+
+// ---------------------------------------------------------------- history
+function ewTrends(rows) {
+  const x = rows.map((r, i) => i + 1);
+  const mk = (id, series, data) => {
+    const el = document.getElementById(id);
+    const u = new uPlot({width: el.clientWidth || 400, height: 200, series, legend: {show: true, live: false},
+                         scales: {x: {time: false}}, axes: [{label: M("history.session")}, {}], cursor: {show: false}},
+                        [x, ...data], el);
+    return u;
+  };
+  const dot = c => ({stroke: c, width: 2, points: {show: true, size: 10, fill: c}});
+  mk("trend-range", [{}, {label: M("history.range"), ...dot("#1f77b4")}], [rows.map(r => r.range_span)]);
+  mk("trend-rating", [{}, {label: M("after.comfort"), ...dot("#2ca02c")}, {label: M("after.resistance"), ...dot("#ff7f0e")},
+                      {label: M("after.fatigue"), ...dot("#d62728")}],
+     [rows.map(r => r.comfort), rows.map(r => r.resistance), rows.map(r => r.fatigue)]);
+  mk("trend-lambda", [{}, {label: M("after.lambda"), ...dot("#9467bd")}], [rows.map(r => r.lambda)]);
+}
+
+document.addEventListener("DOMContentLoaded", () => {
+  if (document.body.dataset.page !== "live") { ewPollStatus(); setInterval(ewPollStatus, 1000); }
+});

@@ -169,8 +169,8 @@ def test_commands_follow_the_state_machine_and_a_closed_live_page_is_a_pause(tmp
         assert r.json()["message"] == text("ok.estop"), c.get("/api/status").json()
         st = _wait_ended(c)
         assert st["summary"]["state"] == "fault" and "console e-stop button" in st["summary"]["reason"]
-        r = c.post("/api/session/estop")
-        assert r.status_code == 409 and "has ended" in r.json()["message"]
+        r = c.post("/api/session/estop")  # works in every state: after the end it says so
+        assert r.status_code == 200 and r.json()["message"] == text("ok.estop_ended", state="fault")
         folder = tmp_path / "data" / "sessions" / sid
     data = read_session(folder)
     ev = [(e["t_s"], e["kind"], e["detail"]) for e in data.events]

@@ -8,6 +8,7 @@ checked against the session's own state machine in the worker, each answered
 ``(ok, message key, details)``; live data comes back through the snapshot in shared memory,
 published every 10 ticks (:mod:`.snapshot`).
 
+An e-stop is taken in every state (after the end it only answers that the robot is stopped).
 The loop never waits for the caller. A lost caller is a pause: when the pipe closes (the caller
 crashed or exited without stopping the session) or the caller sends ``hold``, a training session
 pauses at once (the robot holds its pose) and a calibrating one pauses as soon as training
@@ -86,12 +87,12 @@ class _Commands:
         name = state.name.lower()
         if cmd == "status":
             return True, "status", {"state": name, "faults": list(s.faults)}
-        if s.sm.ended or s.supervisor.tripped:
-            return False, "refused.ended", {"state": name}
-        if cmd == "estop":
+        if cmd == "estop":  # in every state; after the end the robot is already stopped
             s.request_estop(reason)
             s.snapshot.request_estop()
-            return True, "ok.estop", {}
+            return (True, "ok.estop_ended", {"state": name}) if s.sm.ended else (True, "ok.estop", {})
+        if s.sm.ended or s.supervisor.tripped:
+            return False, "refused.ended", {"state": name}
         if cmd == "stop":
             s.request_stop(reason)
             return True, "ok.stop", {}
@@ -119,7 +120,7 @@ class _Commands:
         s = self.s
         if s.cfg.session.realtime:  # below the loop, above everything else (see Session.run)
             realtime_setup(s.cfg.session.sched_fifo, -1, WORKER_PRIORITY)
-        while not s.sm.ended:
+        while True:  # until the process ends: commands are answered during the stop ramp and after
             if self.hold_reason and s.sm.state is State.TRAINING and not s.supervisor.tripped:
                 reason, self.hold_reason = self.hold_reason, ""
                 self._toggle_pause(State.PAUSED, reason)
@@ -268,8 +269,9 @@ class SessionWorker:
 
     def estop(self, reason: str) -> tuple[bool, str, dict]:
         """E-stop: the snapshot's request slot at once (the tick reads it), then the command with its reason."""
-        if not self.ended.is_set():
-            self.snapshot.request_estop()
+        if self.ended.is_set():
+            return True, "ok.estop_ended", {"state": (self.summary or {}).get("state", "ended")}
+        self.snapshot.request_estop()
         return self.command("estop", reason)
 
     def read(self, out) -> bool:

@@ -149,6 +149,8 @@ class Session:
     handler) and :meth:`request_estop` may be called from anywhere.
     """
 
+    estop_key_reason = "e-stop key"  # what the snapshot's e-stop slot is called in the fault's reason
+
     def __init__(self, cfg: RunConfig, folder: Path, *, faults: Sequence[SimFault] = (),
                  snapshot: Snapshot | None = None, meta: dict | None = None, hold_after_stop_s: float = 0.1) -> None:
         self.cfg = cfg
@@ -355,7 +357,7 @@ class Session:
         if self.writer.overflowed:
             extra |= F_WRITER
         if self.snapshot is not None and self.snapshot.estop_requested:
-            self.request_estop("e-stop key")
+            self.request_estop(self.estop_key_reason)
         if self._estop_request:
             extra |= F_EXTERNAL
         # the watchdog starts with the clock: a device sample from before the session start (a

@@ -43,7 +43,10 @@ CONFIRM_S = 0.5  # how long a pause or resume waits for the loop to take it
 
 class WorkerSession(Session):
     """A :class:`Session` that also publishes the sEMG envelopes (V) and the trained joint's
-    intention events (count and the direction of the last start) in its snapshot."""
+    intention events (count and the direction of the last start) in its snapshot; the
+    snapshot's e-stop slot is the console's button."""
+
+    estop_key_reason = "console e-stop button"
 
     def _publish(self, t, q, q_ref, compute_us) -> None:
         a = self.snapshot.begin()

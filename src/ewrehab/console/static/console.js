@@ -46,7 +46,7 @@ async function ewPollStatus() {
   try {
     const r = await fetch("/api/status");
     const d = await r.json();
-    ewBadge(d.state, d.text);
+    ewBadge(d.ended ? "none" : d.state, d.ended ? M("state.none") : d.text);
   } catch (e) { ewBadge("none", "?"); }
 }
 
@@ -112,10 +112,10 @@ function ewLive(hz) {
   const cols = {t: [], force: [], fused: [], bandHi: [], bandLo: [], intent: [], q: [], qref: []};
   const fp = ewPlot(document.getElementById("plot-force"), [
     {},
-    {label: M("live.measured"), stroke: "#1f77b4", width: 2},
-    {label: M("live.fused"), stroke: "#d62728", width: 3},
+    {label: M("live.measured"), stroke: "#8cb8e0", width: 6},
+    {label: M("live.fused"), stroke: "#d62728", width: 2},
     {label: M("live.band"), stroke: "#999", dash: [6, 6]},
-    {label: "−", stroke: "#999", dash: [6, 6]},
+    {label: "", stroke: "#999", dash: [6, 6]},
     {label: M("live.intention"), stroke: "#2ca02c", width: 0, points: {show: true, size: 14, fill: "#2ca02c"}},
   ], 250, [{series: [3, 4], fill: "rgba(120,120,120,0.12)"}]);
   const ap = ewPlot(document.getElementById("plot-angle"), [
@@ -152,7 +152,7 @@ function ewLive(hz) {
     $("pause").disabled = d.state !== "training";
     $("resume").disabled = d.state !== "paused";
     $("stop").disabled = d.ended || d.state === "stopped" || d.state === "fault";
-    if (d.t !== lastT && !d.ended) { push(d); frames++; lastT = d.t; }
+    if (d.t !== lastT && !d.ended && d.state !== "idle") { push(d); frames++; lastT = d.t; }
     if (d.time_to_stop_ms !== null && window.ewEstopT0 !== null && !window.ewEstopResult) {
       window.ewEstopResult = {browser_ms: performance.now() - window.ewEstopT0, supervisor_ms: d.time_to_stop_ms};
       ewBanner(M("app.estop_done", {browser_ms: window.ewEstopResult.browser_ms.toFixed(0),
@@ -193,10 +193,15 @@ function ewTrends(rows) {
   const x = rows.map((r, i) => i + 1);
   const mk = (id, series, data) => {
     const el = document.getElementById(id);
-    const u = new uPlot({width: el.clientWidth || 400, height: 200, series, legend: {show: true, live: false},
-                         scales: {x: {time: false}}, axes: [{label: M("history.session")}, {}], cursor: {show: false}},
-                        [x, ...data], el);
-    return u;
+    if (data.every(col => col.every(v => v === null || v === undefined))) {
+      el.textContent = M("after.undefined");
+      el.className = "hint";
+      return null;
+    }
+    return new uPlot({width: el.clientWidth || 400, height: 200, series, legend: {show: true, live: false},
+                      scales: {x: {time: false, range: [0.5, x.length + 0.5]}},
+                      axes: [{label: M("history.session"), incrs: [1, 2, 5, 10, 20, 50, 100]}, {}],
+                      cursor: {show: false}}, [x, ...data], el);
   };
   const dot = c => ({stroke: c, width: 2, points: {show: true, size: 10, fill: c}});
   mk("trend-range", [{}, {label: M("history.range"), ...dot("#1f77b4")}], [rows.map(r => r.range_span)]);

@@ -199,3 +199,24 @@ def test_every_request_needs_the_token_when_one_is_set(tmp_path):
         with pytest.raises(WebSocketDisconnect):
             with c.websocket_connect("/ws") as ws:
                 ws.receive_json()
+
+
+def test_guided_range_calibration_offers_the_range_reached_to_the_setup(tmp_path):
+    with _client(tmp_path) as c:
+        c.post("/api/patients", json={"id": "P-rom"})
+        r = c.post("/api/session/rom", json={"joint": "elbow", "rom_s": 500.0})
+        assert r.status_code == 400 and "rom_s: must be a number from 5 to 120" in r.json()["message"]
+        r = c.post("/api/session/rom", json={"joint": "elbow", "rom_s": 5.0, "rest_s": 0.7, "contractions": 0,
+                                             "realtime": False})
+        assert r.status_code == 200, r.text
+        sid = r.json()["session_id"]
+        assert _wait_ended(c)["summary"]["state"] == "stopped"
+        s = c.get(f"/api/sessions/{sid}").json()
+        assert s["mode"] == "active"
+        lo, hi = s["metrics"]["range_reached_deg"]
+        page = c.get("/setup", params={"range_from": sid}).text
+        import math
+        assert f"Range {math.ceil(lo)} to {math.floor(hi)} deg" in page and 'id="rom-note"' in page
+        row = c.app.state.console.index.get(sid) if hasattr(c.app, "state") else None
+        assert row is None or tuple(row.config["range"]["elbow_deg"]) == (-110.0, 10.0)
+        print(f"guided range calibration (5 s, sim subject): reached {lo:.1f} to {hi:.1f} deg")

@@ -8,7 +8,6 @@ the test prints where."""
 from __future__ import annotations
 
 import os
-import shutil
 import time
 from pathlib import Path
 
@@ -17,18 +16,16 @@ import pytest
 from console_helpers import QUICK, ConsoleServer
 
 sync_api = pytest.importorskip("playwright.sync_api")
-CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
+from ewrehab.console.browser import CHROMIUM_FLAGS, TOUCH_SCREEN, chromium_path  # noqa: E402
+
+CHROMIUM = chromium_path()
 pytestmark = pytest.mark.skipif(CHROMIUM is None, reason="Debian's chromium is not installed")
-# Without these (and a fresh profile) chromium tries to reach outside hosts.
-FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-         "--disable-background-networking", "--disable-component-update", "--disable-sync"]
-VIEW = {"width": 1280, "height": 800}  # the control box's touch screen
 
 
 def launch(p, profile: Path):
     """Chromium with the required flags and a fresh ``--user-data-dir`` (``profile``)."""
-    return p.chromium.launch_persistent_context(str(profile), executable_path=CHROMIUM, args=FLAGS, headless=True,
-                                                viewport=VIEW)
+    return p.chromium.launch_persistent_context(str(profile), executable_path=CHROMIUM, args=list(CHROMIUM_FLAGS),
+                                                headless=True, viewport=TOUCH_SCREEN)
 
 
 def _targets_too_small(page) -> list[str]:
@@ -91,7 +88,7 @@ def test_a_full_session_in_the_browser(tmp_path):
             res = page.evaluate("window.ewEstopResult")
             page.wait_for_selector("#rate:not([hidden])", timeout=30_000)
             assert "Safe stop" in page.inner_text("#banner")
-            assert "external e-stop" in page.inner_text("#live-stop")
+            assert "external e-stop (console e-stop button)" in page.inner_text("#live-stop")
             page.screenshot(path=str(shots / "live_estop.png"))
             print(f"e-stop from the browser: the page showed the safe stop {res['browser_ms']:.0f} ms after the "
                   f"button; the supervisor's time to zero torque {res['supervisor_ms']:.1f} ms")
@@ -102,7 +99,7 @@ def test_a_full_session_in_the_browser(tmp_path):
             for k, v in (("comfort", 7), ("resistance", 4), ("fatigue", 3)):
                 page.click(f".seg[data-name={k}] label:has(input[value='{v}'])")
             page.click("#save-rating")
-            page.wait_for_selector("#banner:not([hidden])")
+            page.wait_for_selector("#banner:not(.empty)")
             assert "saved" in page.inner_text("#banner")
             page.screenshot(path=str(shots / "after.png"), full_page=True)
             assert not _targets_too_small(page), _targets_too_small(page)

@@ -199,7 +199,7 @@ def test_runtime_safety_and_hardware_import_only_downwards():
     assert out.strip() == "[]"
     for pkg, banned in (("safety", ("control", "fusion", "hardware", "runtime")),
                         ("hardware", ("control", "fusion", "runtime", "safety")),
-                        ("runtime", ("experiments", "cli"))):
+                        ("runtime", ("experiments", "cli", "console"))):
         src = Path(__file__).resolve().parents[1] / "src" / "ewrehab" / pkg
         for f in src.glob("*.py"):
             text = f.read_text()

@@ -77,6 +77,10 @@ def _version_and_package_data(bin_dir, work, env):
     site = Path(bin_dir).parent
     assert site in Path(where).parents and site in Path(model).parents and Path(model).is_file()
     assert int(nu) == 3  # the packaged MJCF compiles: three motors
+    files = ("messages_en.toml", "templates/base.html", "templates/live.html", "static/console.js",
+             "static/console.css", "static/vendor/uplot/uPlot.iife.min.js", "static/vendor/uplot/LICENSE")
+    probe = f"import importlib.resources as r; c = r.files('ewrehab.console'); print(all((c / f).is_file() for f in {files}))"
+    assert _run([bin_dir / "python", "-c", probe], cwd=work, env=env).stdout.strip() == "True"  # the console's files
 
 
 def _fusion_experiment(bin_dir, work, env):

@@ -107,6 +107,7 @@ PARAMS = {
 RANGE_BOUNDS_DEG = {j: (round(math.degrees(lo)), round(math.degrees(hi))) for j, lo, hi in
                     zip(JOINTS, AdmittanceParams().q_min, AdmittanceParams().q_max)}
 MAX_REPETITIONS = 1000
+ROM_S = (5.0, 120.0)  # a guided range-of-motion calibration lasts this long, s
 
 
 def _field_bounds(key: str) -> tuple[float, float]:
@@ -187,6 +188,7 @@ class Console:
         self.index = SessionIndex(index_path(self.root))
         self.worker: SessionWorker | None = None
         self.reps_target = 0
+        self.purpose = "training"  # or "rom": a guided range-of-motion calibration
         self.selected: str | None = None
         self.live_clients = 0
         self._lock = threading.Lock()
@@ -197,10 +199,19 @@ class Console:
     def running(self) -> bool:
         return self.worker is not None and not self.worker.ended.is_set()
 
-    def start(self, body: dict) -> str:
-        """Validate the set-up and start its session process; its id."""
-        if isinstance(body, dict) and "patient_id" not in body and self.selected:
+    def start(self, body: dict, purpose: str = "training") -> str:
+        """Validate the set-up and start its session process; its id. A ``"rom"`` session is the
+        guided range-of-motion calibration: active mode over the joint's whole mechanical range
+        for ``rom_s`` s; the range it reaches is offered to the next set-up."""
+        if not isinstance(body, dict):
+            raise ConsoleError(400, text("error.bad_json"))
+        if "patient_id" not in body and self.selected:
             body = {**body, "patient_id": self.selected}
+        if purpose == "rom":
+            body = dict(body)
+            rom_s = _number("rom_s", body.pop("rom_s", 20.0), *ROM_S)
+            lo, hi = RANGE_BOUNDS_DEG.get(body.get("joint", self.settings.config.session.joint), (0, 0))
+            body |= {"mode": "active", "duration_s": rom_s, "range_lo_deg": lo, "range_hi_deg": hi, "repetitions": 0}
         pid = body.get("patient_id") if isinstance(body, dict) else None
         if not pid:
             raise ConsoleError(400, text("error.no_patient"))
@@ -221,7 +232,7 @@ class Console:
                 raise ConsoleError(400, text("error.start_failed", reason=str(e))) from None
             if self.worker is not None:
                 self.worker.close()
-            self.worker, self.reps_target, self.selected = worker, reps, pid
+            self.worker, self.reps_target, self.selected, self.purpose = worker, reps, pid, purpose
         return sid
 
     def command(self, cmd: str, reason: str) -> dict:
@@ -264,7 +275,7 @@ class Console:
                  "time_to_stop_ms": None if math.isnan(g["time_to_stop_ms"]) else g["time_to_stop_ms"],
                  "period_err_us": g["period_err_us"], "overruns": int(g["overruns"]),
                  "duration_s": g["duration_s"], "session_id": w.session_id if w else None,
-                 "band_n": w.cfg.gains.deadband_n if w else 2.0,
+                 "band_n": w.cfg.gains.deadband_n if w else 2.0, "purpose": self.purpose,
                  "ended": bool(w and w.ended.is_set())}
         if w is not None and w.summary is not None:
             frame["summary"] = {"state": w.summary["state"], "reason": w.summary["reason"],
@@ -399,8 +410,16 @@ def create_app(settings: ConsoleSettings) -> FastAPI:
         return page(request, "patients.html", "patients", patients=pts, show_archived=bool(archived))
 
     @app.get("/setup")
-    async def setup_page(request: Request):
+    async def setup_page(request: Request, range_from: str | None = None):
         c = settings.config
+        rom = None
+        if range_from:  # the range a guided calibration reached, rounded inward to whole degrees
+            r = row_of(range_from)
+            reached = (r.metrics or {}).get("range_reached_deg")
+            if reached and r.joint in JOINTS:
+                lo, hi = math.ceil(reached[0]), math.floor(reached[1])
+                if lo < hi:
+                    rom = {"joint": r.joint, "range": [lo, hi], "session": r.session_id}
         defaults = {"joint": c.session.joint, "mode": c.session.mode, "duration_s": c.session.duration_s,
                     "rest_s": c.calibration.rest_s, "contractions": c.calibration.force_model_contractions,
                     "fusion_gain": c.gains.fusion_gain, "deadband_n": c.gains.deadband_n,
@@ -410,8 +429,12 @@ def create_app(settings: ConsoleSettings) -> FastAPI:
         per_joint = {j: {"admittance_m": c.gains.admittance_m[i], "admittance_b": c.gains.admittance_b[i],
                          "resist_nm": c.modes.resist_nm[i], "range": list(getattr(c.range, f"{j}_deg"))}
                      for i, j in enumerate(JOINTS)}
+        if rom is not None:
+            defaults["joint"] = rom["joint"]
+            per_joint[rom["joint"]]["range"] = rom["range"]
         return page(request, "setup.html", "setup", defaults=defaults, per_joint=per_joint, joints=JOINTS,
-                    modes=MODES, bounds=BOUNDS, range_bounds=RANGE_BOUNDS_DEG, max_reps=MAX_REPETITIONS)
+                    modes=MODES, bounds=BOUNDS, range_bounds=RANGE_BOUNDS_DEG, max_reps=MAX_REPETITIONS, rom=rom,
+                    rom_s=ROM_S)
 
     @app.get("/live")
     async def live_page(request: Request):
@@ -482,6 +505,12 @@ def create_app(settings: ConsoleSettings) -> FastAPI:
         sid = await run_in_threadpool(console.start, b)
         return {"ok": True, "session_id": sid}
 
+    @app.post("/api/session/rom")
+    async def api_rom(request: Request):
+        b = await body_of(request)
+        sid = await run_in_threadpool(console.start, b, "rom")
+        return {"ok": True, "session_id": sid}
+
     @app.post("/api/session/{cmd}")
     async def api_command(cmd: str):
         if cmd not in ("pause", "resume", "stop", "estop"):
@@ -546,6 +575,7 @@ def create_app(settings: ConsoleSettings) -> FastAPI:
                 last_msg = asyncio.get_running_loop().time()
 
         listener = asyncio.create_task(listen())
+        next_t = asyncio.get_running_loop().time()
         try:
             while not listener.done():
                 now = asyncio.get_running_loop().time()
@@ -559,7 +589,8 @@ def create_app(settings: ConsoleSettings) -> FastAPI:
                     await ws.send_json(frame)
                 else:
                     await ws.send_json({"state": "none", "state_text": text("state.none"), "ended": True})
-                await asyncio.sleep(period)
+                next_t = max(next_t + period, now)  # a fixed rate, without catching up after a stall
+                await asyncio.sleep(max(0.0, next_t - asyncio.get_running_loop().time()))
         except Exception:  # noqa: BLE001  (the page went away: disconnect, closed socket, reset)
             pass
         finally:

@@ -11,7 +11,6 @@ function ewBanner(text, bad) {
   const b = document.getElementById("banner");
   b.textContent = text;
   b.className = "banner" + (bad ? " bad" : "");
-  b.hidden = false;
 }
 
 async function ewPost(url, body) {
@@ -78,18 +77,22 @@ function ewJoint() {
     f.elements[k].value = v; f.elements[k].min = rb[0]; f.elements[k].max = rb[1];
   }
 }
-async function ewStart() {
+async function ewStart(rom) {
   const f = document.getElementById("setup");
-  const body = {joint: f.querySelector("input[name=joint]:checked").value,
-                mode: f.querySelector("input[name=mode]:checked").value};
-  for (const el of f.querySelectorAll("input[type=number]")) {
-    if (el.value !== "") body[el.name] = Number(el.value);
+  const body = {joint: f.querySelector("input[name=joint]:checked").value};
+  if (rom) {  // the guided range-of-motion calibration: active mode over the whole range
+    body.rom_s = Number(document.getElementById("rom-s").value);
+  } else {
+    body.mode = f.querySelector("input[name=mode]:checked").value;
+    for (const el of f.querySelectorAll("input[type=number][name]")) {
+      if (el.value !== "") body[el.name] = Number(el.value);
+    }
   }
-  const btn = document.getElementById("start");
+  const btn = document.getElementById(rom ? "rom" : "start");
   btn.disabled = true;
   ewBanner(M("setup.starting"), false);
   try {
-    await ewPost("/api/session", body);
+    await ewPost(rom ? "/api/session/rom" : "/api/session", body);
     location.href = "/live";
   } catch (e) { btn.disabled = false; }
 }
@@ -117,12 +120,12 @@ function ewLive(hz) {
     {label: M("live.band"), stroke: "#999", dash: [6, 6]},
     {label: "", stroke: "#999", dash: [6, 6]},
     {label: M("live.intention"), stroke: "#2ca02c", width: 0, points: {show: true, size: 14, fill: "#2ca02c"}},
-  ], 250, [{series: [3, 4], fill: "rgba(120,120,120,0.12)"}]);
+  ], 225, [{series: [3, 4], fill: "rgba(120,120,120,0.12)"}]);
   const ap = ewPlot(document.getElementById("plot-angle"), [
     {},
     {label: M("live.angle_q"), stroke: "#1f77b4", width: 3},
     {label: M("live.target"), stroke: "#ff7f0e", width: 2, dash: [8, 4]},
-  ], 250, []);
+  ], 225, []);
   let lastEvents = null, frames = 0, lastT = null, sid = null;
   window.ewLiveFrames = () => frames;
   window.ewLiveLastT = () => lastT;
@@ -162,8 +165,11 @@ function ewLive(hz) {
     if (d.summary) {
       box.hidden = false;
       box.textContent = M("live.ended", {state: M("state." + d.summary.state), reason: d.summary.reason});
-      $("rate").hidden = false;
+      const rom = d.purpose === "rom";
+      $("rate").hidden = rom;
       $("rate").href = "/after/" + d.session_id;
+      $("use-range").hidden = !rom;
+      $("use-range").href = "/setup?range_from=" + d.session_id;
     }
   }
   function connect() {
@@ -191,7 +197,7 @@ async function ewRate(sid) {
 // ---------------------------------------------------------------- history
 function ewTrends(rows) {
   const x = rows.map((r, i) => i + 1);
-  const mk = (id, series, data) => {
+  const mk = (id, series, data, yRange) => {
     const el = document.getElementById(id);
     if (data.every(col => col.every(v => v === null || v === undefined))) {
       el.textContent = M("after.undefined");
@@ -199,7 +205,7 @@ function ewTrends(rows) {
       return null;
     }
     return new uPlot({width: el.clientWidth || 400, height: 200, series, legend: {show: true, live: false},
-                      scales: {x: {time: false, range: [0.5, x.length + 0.5]}},
+                      scales: {x: {time: false, range: [0.5, x.length + 0.5]}, ...(yRange ? {y: {range: yRange}} : {})},
                       axes: [{label: M("history.session"), incrs: [1, 2, 5, 10, 20, 50, 100]}, {}],
                       cursor: {show: false}}, [x, ...data], el);
   };
@@ -207,7 +213,7 @@ function ewTrends(rows) {
   mk("trend-range", [{}, {label: M("history.range"), ...dot("#1f77b4")}], [rows.map(r => r.range_span)]);
   mk("trend-rating", [{}, {label: M("after.comfort"), ...dot("#2ca02c")}, {label: M("after.resistance"), ...dot("#ff7f0e")},
                       {label: M("after.fatigue"), ...dot("#d62728")}],
-     [rows.map(r => r.comfort), rows.map(r => r.resistance), rows.map(r => r.fatigue)]);
+     [rows.map(r => r.comfort), rows.map(r => r.resistance), rows.map(r => r.fatigue)], [0, 10]);
   mk("trend-lambda", [{}, {label: M("after.lambda"), ...dot("#9467bd")}], [rows.map(r => r.lambda)]);
 }
 

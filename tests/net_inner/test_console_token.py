@@ -1,5 +1,6 @@
-"""``ewrehab console --host 0.0.0.0``: refuses to start without a token; with one, every request
-(pages, API, static files, the WebSocket) without it is refused."""
+"""``ewrehab console --host 0.0.0.0`` (only here, inside loopback-only, may a server bind beyond
+loopback): refuses to start without a token; with one, every request (pages, API, static files,
+the WebSocket) without it is refused."""
 
 import base64
 import os
@@ -8,7 +9,8 @@ import subprocess
 import sys
 from pathlib import Path
 
-from console_helpers import ConsoleServer
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from console_helpers import ConsoleServer  # noqa: E402
 
 TOKEN = "off-loopback-token-0123456789"
 

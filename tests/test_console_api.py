@@ -166,12 +166,12 @@ def test_commands_follow_the_state_machine_and_a_closed_live_page_is_a_pause(tmp
             assert _state_soon(c, "training")
         assert _state_soon(c, "paused", 5.0)  # the live page closed: the console holds the session
         r = c.post("/api/session/estop")
-        assert r.json()["message"] == text("ok.estop"), c.get("/api/status").json()
+        folder = tmp_path / "data" / "sessions" / sid
+        assert r.json()["message"] == text("ok.estop")
         st = _wait_ended(c)
         assert st["summary"]["state"] == "fault" and "console e-stop button" in st["summary"]["reason"]
         r = c.post("/api/session/estop")  # works in every state: after the end it says so
         assert r.status_code == 200 and r.json()["message"] == text("ok.estop_ended", state="fault")
-        folder = tmp_path / "data" / "sessions" / sid
     data = read_session(folder)
     ev = [(e["t_s"], e["kind"], e["detail"]) for e in data.events]
     lost = next(t for t, k, d in ev if k == "console" and "live page closed" in d)

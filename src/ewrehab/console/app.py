@@ -36,14 +36,12 @@ from fastapi.templating import Jinja2Templates
 from starlette.background import BackgroundTask
 from starlette.concurrency import run_in_threadpool
 
-from ..control.admittance import AdmittanceParams
 from ..errors import UserInputError
 from ..joints import JOINTS
 from ..runtime.config import RunConfig, with_overrides
 from ..runtime.snapshot import FIELDS, IDX, MODES
 from ..runtime.state import State
-from ..runtime.worker import SessionWorker
-from ..safety.codes import FAULTS, WARNINGS, describe
+from ..runtime.worker import JOINT_LIMITS_RAD, SessionWorker, check_config, describe_state
 from ..storage.index import SessionIndex
 from ..storage.paths import index_path, new_session_id, session_folder
 
@@ -96,7 +94,7 @@ PARAMS = {
     "contractions": ("calibration.force_model_contractions", False, None),
     "fusion_gain": ("gains.fusion_gain", False, None),
     "deadband_n": ("gains.deadband_n", False, None),
-    "admittance_m": ("gains.admittance_m", True, (1e-3, 100.0)),  # AdmittanceParams: m_a > 0, <= 100
+    "admittance_m": ("gains.admittance_m", True, (1e-3, 100.0)),  # the admittance model's: m_a > 0, <= 100
     "admittance_b": ("gains.admittance_b", True, (0.0, 1e3)),  # b_a >= 0, <= 1000
     "passive_move_s": ("modes.passive_move_s", False, None),
     "passive_pause_s": ("modes.passive_pause_s", False, None),
@@ -104,8 +102,8 @@ PARAMS = {
     "assist_detect_ms": ("modes.assist_detect_ms", False, None),
     "resist_nm": ("modes.resist_nm", True, (0.0, 20.0)),
 }
-RANGE_BOUNDS_DEG = {j: (round(math.degrees(lo)), round(math.degrees(hi))) for j, lo, hi in
-                    zip(JOINTS, AdmittanceParams().q_min, AdmittanceParams().q_max)}
+RANGE_BOUNDS_DEG = {j: (round(math.degrees(lo)), round(math.degrees(hi))) for j, (lo, hi) in
+                    zip(JOINTS, JOINT_LIMITS_RAD)}
 MAX_REPETITIONS = 1000
 ROM_S = (5.0, 120.0)  # a guided range-of-motion calibration lasts this long, s
 
@@ -170,10 +168,7 @@ def session_config(base: RunConfig, body: dict) -> tuple[RunConfig, int]:
         over[f"range.{joint}_deg"] = r
     reps = int(_number("repetitions", body.get("repetitions", 0), 0, MAX_REPETITIONS))
     try:
-        cfg = with_overrides(base, over)
-        r = cfg.range_rad()
-        AdmittanceParams(m_a=cfg.gains.admittance_m, b_a=cfg.gains.admittance_b, q_min=tuple(r[:, 0]),
-                         q_max=tuple(r[:, 1]))
+        cfg = check_config(with_overrides(base, over))
     except UserInputError as e:
         raise ConsoleError(400, str(e)) from None
     return cfg, reps
@@ -263,6 +258,7 @@ class Console:
     def live(self, v: np.ndarray) -> dict:
         """One live frame from the snapshot ``v``."""
         g = {k: float(v[i]) for k, i in IDX.items()}
+        faults, warnings = describe_state(int(g["faults"]), int(g["warnings"]))
         st = State(int(g["state"])).name.lower()
         w = self.worker
         frame = {"t": g["t_s"], "state": st, "state_text": text(f"state.{st}"), "mode": MODES[int(g["mode"])],
@@ -271,7 +267,7 @@ class Console:
                             g["emg_env_supinator_v"] * 1e6],
                  "intent_events": int(g["intent_events"]), "intent_dir": int(g["intent_dir"]),
                  "reps": int(g["repetitions"]), "reps_target": self.reps_target,
-                 "faults": describe(int(g["faults"]), FAULTS), "warnings": describe(int(g["warnings"]), WARNINGS),
+                 "faults": faults, "warnings": warnings,
                  "time_to_stop_ms": None if math.isnan(g["time_to_stop_ms"]) else g["time_to_stop_ms"],
                  "period_err_us": g["period_err_us"], "overruns": int(g["overruns"]),
                  "duration_s": g["duration_s"], "session_id": w.session_id if w else None,

@@ -27,6 +27,8 @@ import time
 from multiprocessing import shared_memory
 from pathlib import Path
 
+from ..control.admittance import AdmittanceParams
+from ..safety.codes import F_EXTERNAL, FAULTS, WARNINGS, describe
 from ..storage.index import SessionIndex
 from .clock import realtime_setup
 from .config import RunConfig
@@ -39,6 +41,23 @@ ENV0 = IDX["emg_env_biceps_v"]
 #: ("ended", summary). Caller -> worker: (id, command, reason).
 COMMANDS = ("pause", "resume", "stop", "estop", "hold", "status")
 CONFIRM_S = 0.5  # how long a pause or resume waits for the loop to take it
+
+
+#: (low, high) per joint, rad: the admittance model's default limits, the robot's mechanical range.
+JOINT_LIMITS_RAD = tuple(zip(AdmittanceParams().q_min, AdmittanceParams().q_max))
+
+
+def check_config(cfg: RunConfig) -> RunConfig:
+    """``cfg`` if the parameter objects a session builds from it accept it too (the admittance
+    model on the training range); else the UserInputError naming the field."""
+    r = cfg.range_rad()
+    AdmittanceParams(m_a=cfg.gains.admittance_m, b_a=cfg.gains.admittance_b, q_min=tuple(r[:, 0]), q_max=tuple(r[:, 1]))
+    return cfg
+
+
+def describe_state(faults: int, warnings: int) -> tuple[str, str]:
+    """The snapshot's fault and warning bits as text (for a caller that does not import the safety layer)."""
+    return describe(faults, FAULTS), describe(warnings, WARNINGS)
 
 
 class WorkerSession(Session):
@@ -90,10 +109,12 @@ class _Commands:
         name = state.name.lower()
         if cmd == "status":
             return True, "status", {"state": name, "faults": list(s.faults)}
-        if cmd == "estop":  # in every state; after the end the robot is already stopped
+        if cmd == "estop":  # in every state; the caller's snapshot slot may have tripped it already
             s.request_estop(reason)
             s.snapshot.request_estop()
-            return (True, "ok.estop_ended", {"state": name}) if s.sm.ended else (True, "ok.estop", {})
+            if s.sm.ended and not s.supervisor.trip_faults & F_EXTERNAL:  # ended before, for another reason
+                return True, "ok.estop_ended", {"state": name}
+            return True, "ok.estop", {}
         if s.sm.ended or s.supervisor.tripped:
             return False, "refused.ended", {"state": name}
         if cmd == "stop":
@@ -168,7 +189,7 @@ def worker_main(conn, shm_name: str, cfg_data: dict, folder: str, index_file: st
     except Exception as e:  # noqa: BLE001  (reported to the caller in one line)
         with contextlib.suppress(OSError):
             conn.send(("failed", " ".join(f"{type(e).__name__}: {e}".split())))
-        del snap
+        snap = None
         with contextlib.suppress(BufferError):
             shm.close()
         return
@@ -187,7 +208,7 @@ def worker_main(conn, shm_name: str, cfg_data: dict, folder: str, index_file: st
         a[IDX["state"]] = float(result.state) if result is not None else float(State.FAULT)
         snap.commit()
         commands.send(("ended", None if result is None else _summary(result)))
-        del snap, a, session
+        session.snapshot = snap = a = None  # the views into the shared memory, before closing it
         with contextlib.suppress(BufferError):
             shm.close()
 
@@ -297,4 +318,4 @@ class SessionWorker:
             self.shm.unlink()
 
 
-__all__ = ["COMMANDS", "SessionWorker", "WorkerSession", "worker_main"]
+__all__ = ["COMMANDS", "JOINT_LIMITS_RAD", "SessionWorker", "WorkerSession", "check_config", "describe_state", "worker_main"]

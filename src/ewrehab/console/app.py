@@ -272,6 +272,7 @@ class Console:
                  "period_err_us": g["period_err_us"], "overruns": int(g["overruns"]),
                  "duration_s": g["duration_s"], "session_id": w.session_id if w else None,
                  "band_n": w.cfg.gains.deadband_n if w else 2.0, "purpose": self.purpose,
+                 "rest_s": w.cfg.calibration.rest_s if w else 0.0,
                  "ended": bool(w and w.ended.is_set())}
         if w is not None and w.summary is not None:
             frame["summary"] = {"state": w.summary["state"], "reason": w.summary["reason"],

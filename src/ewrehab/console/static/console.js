@@ -134,8 +134,9 @@ function ewLive(hz) {
     const ev = d.intent_events;
     const mark = (lastEvents !== null && ev > lastEvents) ? d.fused : null;
     lastEvents = ev;
+    const held = d.state === "fault" || d.state === "stopped";  // brakes on: no target to show
     const row = {t: d.t, force: d.force, fused: d.fused, bandHi: d.band_n, bandLo: -d.band_n, intent: mark,
-                 q: d.q, qref: d.q_ref};
+                 q: d.q, qref: held ? null : d.q_ref};
     for (const k in cols) { cols[k].push(row[k]); if (cols[k].length > n) cols[k].shift(); }
     fp.setData([cols.t, cols.force, cols.fused, cols.bandHi, cols.bandLo, cols.intent]);
     ap.setData([cols.t, cols.q, cols.qref]);
@@ -162,7 +163,15 @@ function ewLive(hz) {
                                       supervisor_ms: d.time_to_stop_ms.toFixed(1)}), true);
     }
     const box = $("live-stop");
+    if (d.state === "calibrating") {  // guidance: rest for the tare and baseline, then the contractions
+      box.hidden = false;
+      box.className = "stopbox guide";
+      box.textContent = M(d.t < d.rest_s ? "live.guide_rest" : "live.guide_contract");
+    } else if (!d.summary) {
+      box.hidden = true;
+    }
     if (d.summary) {
+      box.className = "stopbox";
       box.hidden = false;
       box.textContent = M("live.ended", {state: M("state." + d.summary.state), reason: d.summary.reason});
       const rom = d.purpose === "rom";

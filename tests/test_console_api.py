@@ -220,3 +220,29 @@ def test_guided_range_calibration_offers_the_range_reached_to_the_setup(tmp_path
         row = c.app.state.console.index.get(sid) if hasattr(c.app, "state") else None
         assert row is None or tuple(row.config["range"]["elbow_deg"]) == (-110.0, 10.0)
         print(f"guided range calibration (5 s, sim subject): reached {lo:.1f} to {hi:.1f} deg")
+
+
+def test_a_progressive_range_grows_by_its_step_each_repetition(tmp_path):
+    with _client(tmp_path) as c:
+        c.post("/api/patients", json={"id": "P-prog"})
+        r = c.post("/api/session", json={"mode": "active", "progressive_start_deg": 10.0, **FAST})
+        assert r.status_code == 400 and r.json()["message"] == text("error.progressive")
+        r = c.post("/api/session", json={"mode": "passive", "progressive_start_deg": 10.0, "progressive_step_deg": 200.0, **FAST})
+        assert r.status_code == 400 and "progressive_step_deg: must be a number from 0 to 90" in r.json()["message"]
+        r = c.post("/api/session", json={**FAST, "mode": "passive", "duration_s": 9.0, "passive_move_s": 1.0,
+                                         "passive_pause_s": 0.0, "range_lo_deg": -80.0, "range_hi_deg": -45.0,
+                                         "progressive_start_deg": 10.0, "progressive_step_deg": 10.0})
+        assert r.status_code == 200, r.text
+        assert _wait_ended(c)["summary"]["state"] == "stopped"
+        folder = tmp_path / "data" / "sessions" / r.json()["session_id"]
+    tk = read_session(folder).streams["tick"]
+    train = tk["state"] == 3
+    q_ref = np.degrees(tk["q_ref_elbow_rad"][train])
+    # the reference's turning points: each repetition's ends, around the centre -62.5 deg
+    d = np.diff(q_ref)
+    turns = q_ref[1:-1][(d[:-1] > 0) & (d[1:] <= 0) | (d[:-1] < 0) & (d[1:] >= 0)]
+    highs = [v for v in turns if v > -62.5]
+    lows = [v for v in turns if v < -62.5]
+    np.testing.assert_allclose(highs[:3], [-57.5, -52.5, -47.5], atol=0.2)  # 10, 20, 30 deg wide
+    np.testing.assert_allclose(lows[:3], [-67.5, -72.5, -77.5], atol=0.2)
+    assert max(highs) == pytest.approx(-45.0, abs=0.2) and min(lows) == pytest.approx(-80.0, abs=0.2)  # then the whole range

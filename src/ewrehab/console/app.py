@@ -106,6 +106,7 @@ RANGE_BOUNDS_DEG = {j: (round(math.degrees(lo)), round(math.degrees(hi))) for j,
                     zip(JOINTS, JOINT_LIMITS_RAD)}
 MAX_REPETITIONS = 1000
 ROM_S = (5.0, 120.0)  # a guided range-of-motion calibration lasts this long, s
+PROGRESSIVE_DEG = (0.0, 90.0)  # bounds of the progressive range's start and step, deg
 
 
 def _field_bounds(key: str) -> tuple[float, float]:
@@ -215,14 +216,19 @@ class Console:
             raise ConsoleError(400, text("error.patient_unknown", patient=pid))
         if known[pid].archived:
             raise ConsoleError(400, text("error.patient_archived", patient=pid))
+        body = dict(body)
+        prog = (_number("progressive_start_deg", body.pop("progressive_start_deg", 0.0), *PROGRESSIVE_DEG),
+                _number("progressive_step_deg", body.pop("progressive_step_deg", 0.0), *PROGRESSIVE_DEG))
         cfg, reps = session_config(self.settings.config, body)
+        if prog[0] > 0 and cfg.session.mode != "passive":
+            raise ConsoleError(400, text("error.progressive"))
         with self._lock:
             if self.running():
                 raise ConsoleError(409, text("error.running", session=self.worker.session_id))
             sid = new_session_id(datetime.now(timezone.utc))
             try:
                 worker = SessionWorker(cfg, session_folder(self.root, sid), self.index.path, sid,
-                                       orphan_stop_s=self.settings.orphan_stop_s)
+                                       orphan_stop_s=self.settings.orphan_stop_s, progressive_deg=prog)
             except RuntimeError as e:
                 raise ConsoleError(400, text("error.start_failed", reason=str(e))) from None
             if self.worker is not None:
@@ -431,7 +437,7 @@ def create_app(settings: ConsoleSettings) -> FastAPI:
             per_joint[rom["joint"]]["range"] = rom["range"]
         return page(request, "setup.html", "setup", defaults=defaults, per_joint=per_joint, joints=JOINTS,
                     modes=MODES, bounds=BOUNDS, range_bounds=RANGE_BOUNDS_DEG, max_reps=MAX_REPETITIONS, rom=rom,
-                    rom_s=ROM_S)
+                    rom_s=ROM_S, progressive=PROGRESSIVE_DEG)
 
     @app.get("/live")
     async def live_page(request: Request):

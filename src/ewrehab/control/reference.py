@@ -72,17 +72,39 @@ def _check_range(lo: float, hi: float) -> None:
         raise UserInputError(f"training range must satisfy lo < hi, got ({lo}, {hi}) rad")
 
 
+class ProgressiveRange:
+    """The ends (rad) of a training range ``[lo, hi]`` that starts ``start`` wide around its
+    centre and grows by ``step`` per completed repetition until it is the whole range; with
+    ``start = 0`` it is the whole range from the first repetition."""
+
+    def __init__(self, lo: float, hi: float, start: float = 0.0, step: float = 0.0) -> None:
+        _check_range(lo, hi)
+        if not (math.isfinite(start) and math.isfinite(step) and start >= 0.0 and step >= 0.0):
+            raise UserInputError(f"progressive range: start and step must be finite and >= 0, got {start}, {step} rad")
+        self.lo, self.hi, self.start, self.step = lo, hi, start, step
+
+    def ends(self, repetitions: int) -> tuple[float, float]:
+        if self.start <= 0.0:
+            return self.lo, self.hi
+        c, full = 0.5 * (self.lo + self.hi), 0.5 * (self.hi - self.lo)
+        half = min(full, 0.5 * (self.start + repetitions * self.step))
+        return c - half, c + half
+
+
 class MinimumJerkRepetitions:
     """Passive mode: joint ``joint`` goes to ``hi``, pauses ``pause_s``, goes to ``lo``, pauses,
     and so on, each move taking ``move_s`` for the full range (shorter moves scale with their
     distance). ``repetitions`` counts completed lo -> hi -> lo cycles (the first move from the
-    start angle counts as the rising half)."""
+    start angle counts as the rising half). ``progressive`` (a :class:`ProgressiveRange` on
+    ``[lo, hi]``) makes each repetition's ends grow with the count."""
 
-    def __init__(self, joint: int, lo: float, hi: float, move_s: float = 2.0, pause_s: float = 0.5) -> None:
+    def __init__(self, joint: int, lo: float, hi: float, move_s: float = 2.0, pause_s: float = 0.5,
+                 progressive: ProgressiveRange | None = None) -> None:
         _check_range(lo, hi)
         if not (move_s > 0 and pause_s >= 0):
             raise UserInputError(f"move_s must be > 0 and pause_s >= 0, got {move_s}, {pause_s}")
         self.joint, self.lo, self.hi, self.move_s, self.pause_s = joint, lo, hi, move_s, pause_s
+        self.progressive = progressive or ProgressiveRange(lo, hi)
         self.ref = Reference(np.zeros(3), np.zeros(3), np.zeros(3))
         self._move = _Move()
         self.reset(np.zeros(3))
@@ -95,7 +117,8 @@ class MinimumJerkRepetitions:
         self._pause = 0.0
         self._up = True
         a = float(q0[self.joint])
-        self._move.begin(a, self.hi, self.move_s * abs(self.hi - a) / (self.hi - self.lo))
+        hi = self.progressive.ends(0)[1]
+        self._move.begin(a, hi, self.move_s * abs(hi - a) / (self.hi - self.lo))
 
     def update(self, tau_h: np.ndarray, dt: float) -> Reference:
         m, j = self._move, self.joint
@@ -110,7 +133,10 @@ class MinimumJerkRepetitions:
             self.ref.qd[j] = self.ref.qdd[j] = 0.0
         else:
             self._up = not self._up
-            m.begin(m.b, self.hi if self._up else self.lo, self.move_s)
+            lo, hi = self.progressive.ends(self.repetitions)
+            goal = hi if self._up else lo
+            m.begin(m.b, goal, self.move_s if self.progressive.start <= 0.0 else
+                    self.move_s * abs(goal - m.b) / (self.hi - self.lo))
             m.advance(dt, self.ref, j)
         return self.ref
 

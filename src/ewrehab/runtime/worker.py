@@ -28,6 +28,7 @@ from multiprocessing import shared_memory
 from pathlib import Path
 
 from ..control.admittance import AdmittanceParams
+from ..control.reference import MinimumJerkRepetitions, ProgressiveRange
 from ..safety.codes import F_EXTERNAL, FAULTS, WARNINGS, describe
 from ..storage.index import SessionIndex
 from .clock import realtime_setup
@@ -66,6 +67,19 @@ class WorkerSession(Session):
     snapshot's e-stop slot is the console's button."""
 
     estop_key_reason = "console e-stop button"
+
+    def __init__(self, cfg: RunConfig, folder: Path, *, progressive_deg: tuple[float, float] = (0.0, 0.0),
+                 **kw) -> None:
+        self.progressive_rad = tuple(math.radians(v) for v in progressive_deg)  # (start, step); start 0: off
+        super().__init__(cfg, folder, **kw)
+
+    def _reference_source(self):
+        """Passive mode with a progressive range: its ends grow from ``start`` by ``step`` per repetition."""
+        if self.cfg.session.mode != "passive" or self.progressive_rad[0] <= 0.0:
+            return super()._reference_source()
+        (lo, hi), c = self.range[self.j], self.cfg.modes
+        return MinimumJerkRepetitions(self.j, lo, hi, c.passive_move_s, c.passive_pause_s,
+                                      ProgressiveRange(lo, hi, *self.progressive_rad))
 
     def _publish(self, t, q, q_ref, compute_us) -> None:
         a = self.snapshot.begin()
@@ -173,15 +187,16 @@ def _summary(result) -> dict:
 
 
 def worker_main(conn, shm_name: str, cfg_data: dict, folder: str, index_file: str, session_id: str,
-                started_at: float, orphan_stop_s: float) -> None:
+                started_at: float, orphan_stop_s: float, progressive_deg: tuple[float, float] = (0.0, 0.0)) -> None:
     """The worker process: build, index, run and close one session; answer commands meanwhile."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C in the terminal is the caller's to handle
     shm = shared_memory.SharedMemory(name=shm_name)
     snap = Snapshot(shm.buf)
     try:
         cfg = RunConfig(**cfg_data)
-        session = WorkerSession(cfg, Path(folder), snapshot=snap,
-                                meta={"session_id": session_id, "patient_id": cfg.session.patient_id})
+        session = WorkerSession(cfg, Path(folder), snapshot=snap, progressive_deg=progressive_deg,
+                                meta={"session_id": session_id, "patient_id": cfg.session.patient_id,
+                                      "progressive_range_deg": list(progressive_deg)})
         index = SessionIndex(Path(index_file))
         index.begin(session_id=session_id, patient_id=cfg.session.patient_id, joint=cfg.session.joint,
                     mode=cfg.session.mode, config=cfg.model_dump(mode="json"), folder=Path(folder),
@@ -221,7 +236,8 @@ class SessionWorker:
     """
 
     def __init__(self, cfg: RunConfig, folder: Path, index_file: Path, session_id: str, *,
-                 orphan_stop_s: float = 30.0, start_timeout_s: float = 120.0) -> None:
+                 orphan_stop_s: float = 30.0, start_timeout_s: float = 120.0,
+                 progressive_deg: tuple[float, float] = (0.0, 0.0)) -> None:
         self.cfg, self.folder, self.session_id = cfg, Path(folder), session_id
         self.shm = shared_memory.SharedMemory(create=True, size=NBYTES)
         self.snapshot = Snapshot(self.shm.buf)
@@ -235,7 +251,7 @@ class SessionWorker:
         self.process = mp.get_context("spawn").Process(
             target=worker_main, name=f"ewrehab-session-{session_id}", daemon=False,
             args=(child, self.shm.name, cfg.model_dump(mode="json"), str(folder), str(index_file), session_id,
-                  time.time(), orphan_stop_s))
+                  time.time(), orphan_stop_s, tuple(progressive_deg)))
         self.process.start()
         child.close()
         first = self._conn.poll(start_timeout_s) and self._recv()

@@ -60,6 +60,7 @@ def test_a_full_session_in_the_browser(tmp_path):
             page.fill("input[name=duration_s]", "30")
             page.fill("input[name=rest_s]", str(QUICK["rest_s"]))
             page.fill("input[name=contractions]", str(QUICK["contractions"]))
+            page.evaluate("window.scrollTo(0, 0)")  # filling scrolled it: the sticky header would be drawn mid-page
             page.screenshot(path=str(shots / "setup.png"), full_page=True)
             assert not _targets_too_small(page), _targets_too_small(page)
             page.fill("input[name=deadband_n]", "99")  # beyond its bound: refused with its message

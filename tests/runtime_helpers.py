@@ -43,3 +43,39 @@ def assert_recording_complete(data, n_ticks=None, realtime=False):
 
 def event_times(data, kind):
     return [e["t_s"] for e in data.events if e["kind"] == kind]
+
+
+def chain_ticks(data, session):
+    """Row indices of the ticks that ran the training chain (after the tick that started
+    training, before the safe stop began) and, per row, the slice of the recorded sEMG samples
+    it delivered (the tick stream's ``emg_n``)."""
+    tk = data.streams["tick"]
+    t = tk["t_s"]
+    t_train = next(tr.t_s for tr in session.sm.history if tr.dst.name == "TRAINING")
+    rows = np.flatnonzero((t > t_train + 1e-9) & (t < session.supervisor.t_trip_s - 1e-9))
+    ends = np.cumsum(tk["emg_n"].astype(np.int64))
+    return rows, ends - tk["emg_n"].astype(np.int64), ends
+
+
+def replay_chain(data, session):
+    """The training chain run offline (``process_block``, from reset) over the recorded sEMG
+    samples of its ticks, each with its tick's recorded force and joint angles; returns (rows,
+    the recorded fused elbow force at those ticks, the offline chain's newest output there)."""
+    rows, a, b = chain_ticks(data, session)
+    emg_s, tk, fs = data.streams["emg"], data.streams["tick"], data.streams["force"]
+    emg = np.c_[emg_s["emg_biceps_v"], emg_s["emg_pronator_teres_v"], emg_s["emg_supinator_v"]]
+    F = np.c_[fs["f_x_n"], fs["f_y_n"], fs["f_z_n"]]
+    Q = np.c_[tk["q_elbow_rad"], tk["q_wrist_rad"], tk["q_radioulnar_rad"]]
+    assert len(F) == len(tk["t_s"])  # the sim force: one sample per tick
+    n = b[rows] - a[rows]
+    idx = np.concatenate([np.arange(a[r], b[r]) for r in rows])
+    chain = session.loop.chain
+    chain.reset()
+    out = chain.process_block(emg[idx], f_sensor=np.repeat(F[rows], n, axis=0), q=np.repeat(Q[rows], n, axis=0))
+    last = np.cumsum(n) - 1
+    newest = np.empty(len(rows))  # the newest output at each tick (held over ticks without a sample)
+    have = np.flatnonzero(n > 0)
+    pos = np.searchsorted(have, np.arange(len(rows)), side="right") - 1
+    assert pos[0] >= 0, "the first training tick had no sEMG sample"
+    newest[:] = out.fused[last[have[pos]], 0]
+    return rows, tk["fused_elbow_n"][rows], newest, int(n.sum())

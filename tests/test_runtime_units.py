@@ -17,8 +17,8 @@ from ewrehab.runtime.config import RunConfig, default_toml, load_config, with_ov
 from ewrehab.runtime.snapshot import IDX, Snapshot
 from ewrehab.runtime.state import SessionStateMachine, State
 from ewrehab.safety.limits import SafetyLimits
-from ewrehab.safety.codes import (F_ACC, F_DRIVE, F_ESTOP, F_INTERACTION, F_NAN_Q, F_POS, F_STALE_EMG, F_VEL,
-                                  W_EMG_FLAT, W_EMG_POP, W_EMG_SAT)
+from ewrehab.safety.codes import (F_ACC, F_CMD, F_DRIVE, F_ESTOP, F_FOLLOW, F_INTERACTION, F_NAN_Q, F_POS,
+                                  F_TAU_ACTUAL, F_VEL, W_EMG_FLAT, W_EMG_POP, W_EMG_SAT, W_EMG_STALE, W_REF_CLIP)
 from ewrehab.safety.supervisor import Supervisor
 from ewrehab.sensing.force_torque import pack_params
 
@@ -85,7 +85,8 @@ def _sup(**over):
 
 def _check(s, t=1.0, emg=None, f=None, q=None, qd=None, emg_new=True, emg_t=None, drive_fault=False, estop=False):
     emg = np.full(3, 1e-5) + 1e-6 * np.random.default_rng(int(t * 1e3)).standard_normal(3) if emg is None else emg
-    return s.check_inputs(t, emg, t if emg_t is None else emg_t, emg_new, np.zeros(3) if f is None else f, t, True,
+    blk = np.atleast_2d(emg) if emg_new else np.zeros((0, 3))
+    return s.check_inputs(t, blk, t if emg_t is None else emg_t, np.zeros(3) if f is None else f, t, True,
                           np.array([-1.0, 0.0, 0.0]) if q is None else q, np.zeros(3) if qd is None else qd, t,
                           drive_fault, estop)
 
@@ -103,7 +104,6 @@ def test_supervisor_passes_nominal_inputs_and_clips_commands():
     ({"qd": np.array([0.0, 5.0, 0.0])}, F_VEL),
     ({"q": np.array([math.nan, 0.0, 0.0])}, F_NAN_Q),
     ({"f": np.array([100.0, 0.0, 0.0])}, F_INTERACTION),
-    ({"emg_t": 0.9}, F_STALE_EMG),
     ({"drive_fault": True}, F_DRIVE),
     ({"estop": True}, F_ESTOP),
 ])
@@ -135,13 +135,65 @@ def test_supervisor_emg_checks_fall_back_without_stopping():
     for k in range(60):
         _check(s, 1.0 + k * DT, emg=np.array([0.0, 1e-5 * (-1) ** k, 2e-5 * (-1) ** k]))
     assert s.warnings_seen & W_EMG_FLAT and not s.emg_ok and not s.tripped
-    np.testing.assert_array_equal(s.emg_safe, 0.0)
     s = _sup()
     s.set_emg_peak(5e-4)
     _check(s, 1.0, emg=np.array([5e-3, 0.0, 1e-5]))  # 10x the calibrated peak: below the 20x pop threshold
     assert s.emg_ok
     _check(s, 1.001, emg=np.array([2e-2, 0.0, 1e-5]))
     assert s.warnings & (W_EMG_POP | W_EMG_SAT) and not s.emg_ok and not s.tripped
+
+
+def test_stale_emg_is_force_only_while_it_lasts_not_a_stop():
+    s = _sup()
+    assert _check(s, 1.0, emg_t=0.9) == 0  # 100 ms old: beyond the 20 ms watchdog
+    assert s.warnings & W_EMG_STALE and s.emg_stale and s.emg_ok and not s.tripped
+    _check(s, 1.001)
+    assert not s.emg_stale and not s.warnings & W_EMG_STALE
+
+
+def test_every_sample_of_a_block_is_checked():
+    s = _sup()
+    blk = np.full((20, 3), 1e-5) + 1e-6 * np.random.default_rng(0).standard_normal((20, 3))
+    blk[7, 1] = 5.0  # one 5 V sample inside a 2 kHz block; the newest sample is fine
+    assert s.check_inputs(1.0, blk, 1.0, np.zeros(3), 1.0, True, np.array([-1.0, 0, 0]), np.zeros(3), 1.0,
+                          False, False) == 0
+    assert s.warnings & W_EMG_SAT and not s.emg_ok
+    with pytest.raises(ValueError, match=r"emg must be \(n, 3\)"):
+        s.check_inputs(1.0, np.zeros(3), 1.0, np.zeros(3), 1.0, True, np.zeros(3), np.zeros(3), 1.0, False, False)
+    # flat line counted in samples at the stream's rate: 50 ms at 2 kHz = 100 samples
+    s2 = Supervisor(SafetyLimits(), DT, pack_params(PlantParams().geometry), 3, emg_rate_hz=2000.0)
+    flat = np.zeros((99, 3))
+    s2.check_inputs(1.0, flat, 1.0, np.zeros(3), 1.0, True, np.array([-1.0, 0, 0]), np.zeros(3), 1.0, False, False)
+    assert s2.emg_ok
+    s2.check_inputs(1.001, flat[:2], 1.001, np.zeros(3), 1.001, True, np.array([-1.0, 0, 0]), np.zeros(3), 1.001,
+                    False, False)
+    assert not s2.emg_ok and s2.warnings & W_EMG_FLAT
+
+
+def test_position_target_step_is_clipped_and_following_error_faults():
+    s = _sup()
+    q = np.array([-1.0, 0.0, 0.0])
+    _check(s, 1.0)
+    out = s.check_reference(1.0, np.array([-0.5, 0.0, 0.0]), q, np.zeros(3)).copy()  # a 0.5 rad jump
+    np.testing.assert_allclose(out, [-1.0 + 3.0 * DT, 0.0, 0.0])  # at most qd_max x dt from the measured pose
+    assert s.warnings & W_REF_CLIP and not s.tripped
+    for k in range(1, 200):  # keep asking for the jump while the drive does not move: following error
+        out = s.check_reference(1.0 + k * DT, np.array([-0.5, 0.0, 0.0]), q, np.zeros(3)).copy()
+        if s.tripped:
+            break
+    assert s.trip_faults == F_FOLLOW and "following error" in s.trip_reason
+    assert abs(out[0] - q[0]) <= 0.35 + 3.0 * DT
+    held = s.check_reference(2.0, np.array([0.0, 0.0, 0.0]), q, np.zeros(3))
+    np.testing.assert_array_equal(held, out)  # tripped: the target stays
+
+
+@pytest.mark.parametrize("tau, q_ref, bit", [([30.0, 0.0, 0.0], [-1.0, 0.0, 0.0], F_TAU_ACTUAL),
+                                             ([0.0, 0.0, 0.0], [math.nan, 0.0, 0.0], F_CMD)])
+def test_drive_torque_actual_over_limit_or_a_bad_target_is_a_fault(tau, q_ref, bit):
+    s = _sup()
+    q = np.array([-1.0, 0.0, 0.0])
+    out = s.check_reference(1.0, np.array(q_ref), q, np.array(tau))
+    assert s.tripped and s.trip_faults & bit and np.all(np.isfinite(out))
 
 
 def test_non_finite_command_trips():

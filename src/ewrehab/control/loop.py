@@ -15,6 +15,7 @@ from typing import Protocol
 import numpy as np
 from numba import njit, vectorize
 
+from ..errors import UserInputError
 from ..fusion.chain import IntentionChain
 from .types import Controller, JointState, Reference
 
@@ -135,6 +136,8 @@ class CompliantLoop:
         self._buf = np.zeros((3, 3))
         self.fused, self.measured, self.tau_h = self._buf[0], self._buf[1], self._buf[2]
         self.ref = Reference(np.asarray(q0, dtype=np.float64).copy(), np.zeros(3), np.zeros(3))
+        self._out = np.zeros(self.chain.layout["lever"].stop)  # the chain's newest output (none yet: no force)
+        self.emg_samples = 0
 
     def tare(self, emg_rest: np.ndarray | None, f_sensor_rest: np.ndarray, q_rest: np.ndarray) -> None:
         """Zero the force sensor (and learn the sEMG rest thresholds) from rest samples; see
@@ -142,8 +145,26 @@ class CompliantLoop:
         self.chain.fit_rest(emg_rest, f_sensor_rest, q_rest)
 
     def tick(self, emg: np.ndarray, f_sensor: np.ndarray, q: np.ndarray, qd: np.ndarray, dt: float) -> np.ndarray:
-        """One control period: sEMG (k,) V, sensor force (3,) N, joint state (rad, rad/s) -> motor torque (3,) N*m."""
-        interaction_tick(self.chain.step(emg, f_sensor=f_sensor, q=q), self._gather, self.deadband_n, self.force_only,
-                         self._buf)
+        """One control period with one sEMG sample: sEMG (k,) V, sensor force (3,) N, joint state
+        (rad, rad/s) -> motor torque (3,) N*m. The chain runs at the control rate."""
+        self._out = self.chain.step(emg, f_sensor=f_sensor, q=q)
+        return self._control(q, qd, dt)
+
+    def tick_block(self, emg: np.ndarray, f_sensor: np.ndarray, q: np.ndarray, qd: np.ndarray, dt: float) -> np.ndarray:
+        """One control period with every sEMG sample that arrived since the last one: ``emg``
+        (n, k) V, oldest first, n >= 0, at the chain's own rate (``chain.config.fs_hz``). The
+        chain runs once per sample, each with this period's sensor force (3,) N and joint angles
+        (held over the block); the control uses the chain's newest output (n = 0: the previous
+        one, no sample repeated). ``emg_samples`` counts the samples the chain consumed.
+        Returns the motor torque (3,) N*m; with one sample per period this is :meth:`tick`."""
+        if np.ndim(emg) != 2:
+            raise UserInputError(f"emg must be a block (n, k), got shape {np.shape(emg)}")
+        for i in range(emg.shape[0]):
+            self._out = self.chain.step(emg[i], f_sensor=f_sensor, q=q)
+        self.emg_samples += emg.shape[0]
+        return self._control(q, qd, dt)
+
+    def _control(self, q: np.ndarray, qd: np.ndarray, dt: float) -> np.ndarray:
+        interaction_tick(self._out, self._gather, self.deadband_n, self.force_only, self._buf)
         self.ref = self.reference.update(self.tau_h, dt)
         return self.controller.update(JointState(q, qd), self.ref, dt)

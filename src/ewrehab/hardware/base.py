@@ -72,7 +72,11 @@ class ForceSensor(Device):
 
 
 class Drives(Device):
-    """The three joint drives: measured state and status; torque commands; brakes."""
+    """The three joint drives: measured state and status; torque commands; brakes.
+    ``position_loop``: the drives close their own position loop on :meth:`reference` (CANopen
+    CSP), so the runtime's safety supervisor bounds that target."""
+
+    position_loop = False
 
     @abstractmethod
     def read(self) -> DriveReading:

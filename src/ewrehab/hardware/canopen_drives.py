@@ -149,6 +149,7 @@ class CanopenDrives(Drives):
         self.nodes: list[_Node] = []
         self.network = None
         self.mode = cfg.mode
+        self.position_loop = cfg.mode == "csp"
         self.syncs = 0
         self.sync_times = np.zeros(0)
         self._sync_log = np.zeros(1 << 16)

@@ -48,15 +48,15 @@ from .snapshot import IDX, MODES, Snapshot
 from .state import SessionStateMachine, State, Transition
 
 EMG_NAMES = ("biceps", "pronator_teres", "supinator")
-TICK_COLUMNS = (("t_s", "late_us", "state", "faults", "warnings", "force_only", "compute_us", "tick_us")
+TICK_COLUMNS = (("t_s", "late_us", "state", "faults", "warnings", "force_only", "compute_us", "tick_us", "emg_n")
                 + tuple(f"{k}_{j}_{u}" for k, u in (("q", "rad"), ("qd", "rad_s"), ("q_ref", "rad"),
                                                     ("qd_ref", "rad_s"), ("tau_ctrl", "nm"), ("tau_cmd", "nm"),
                                                     ("tau_applied", "nm"), ("tau_h", "nm"), ("fused", "n"),
                                                     ("measured", "n"))
                         for j in JOINTS))
-TICK_UNITS = ("s", "us", "", "", "", "", "us", "us") + tuple(u for u in ("rad", "rad/s", "rad", "rad/s", "N*m", "N*m",
+TICK_UNITS = ("s", "us", "", "", "", "", "us", "us", "") + tuple(u for u in ("rad", "rad/s", "rad", "rad/s", "N*m", "N*m",
                                                                      "N*m", "N*m", "N", "N") for _ in JOINTS)
-N_SCALARS = 8
+N_SCALARS = 9
 EXIT_OK, EXIT_FAULT = 0, 3
 #: While a real-time session runs, another thread (the writer, the calibration fit) holds the
 #: interpreter lock at most this long before the loop can take it back (Python's default: 5 ms).
@@ -170,10 +170,14 @@ class Session:
                               faults=faults)
         check_mode(cfg.backend, s.mode, s.realtime)
         self.dev = build_backend(cfg.backend, self.robot.backend, s.rate_hz, self.clock.now)
+        self.emg_rate_hz = float(self.dev.emg.rate_hz)
         self.supervisor = Supervisor(cfg.safety_limits(), self.dt, pack_params(self.plant_params.geometry),
-                                     self.dev.emg.n_channels)
+                                     self.dev.emg.n_channels, self.emg_rate_hz)
         self.controller = _controller(cfg, self.plant_params)
-        self.chain_config = ChainConfig(fs_hz=s.rate_hz, gain=cfg.gains.fusion_gain, min_duration_ms=20.0)
+        # the chain runs on every sEMG sample: designed for the stream's rate
+        self.chain_config = ChainConfig(fs_hz=self.emg_rate_hz, gain=cfg.gains.fusion_gain, min_duration_ms=20.0)
+        c = self.chain_config
+        self._rewarm_n = int(round(2e-3 * max(c.rms_window_ms, c.segment_window_ms) * self.emg_rate_hz))
         self.geometry = self.plant_params.geometry
         self.admittance = AdmittanceFilter(AdmittanceParams(
             m_a=cfg.gains.admittance_m, b_a=cfg.gains.admittance_b, q_min=tuple(self.range[:, 0]),
@@ -207,8 +211,21 @@ class Session:
         self._trip_handled = False
         self._compute_us = np.zeros(max_ticks)
         self.faults: list[dict] = []
-        self._cal_emg = np.zeros((max(rest_n, self.cal_n[1]), self.dev.emg.n_channels))
-        self._cal_f = np.zeros((max(rest_n, self.cal_n[1]), 3))
+        k = self.dev.emg.n_channels
+        # calibration sEMG at the stream's rate (room for twice the nominal count), the force per tick
+        cal_cap = int(2 * max(rest_n, self.cal_n[1]) * self.emg_rate_hz * self.dt) + 1024
+        self._cal_emg = np.zeros((cal_cap, k))
+        self._cal_fm = np.zeros((cal_cap, 3))  # contractions: the measured force held over each sample
+        self._n_cal = self._n_rest = 0
+        self._cal_f = np.zeros((rest_n, 3))
+        self._emg_none = cfg.backend.source("emg") == "none"
+        self._emg1 = np.zeros((1, k))
+        self._zero_blk = np.zeros((1, k))
+        self._emg_latched = False
+        self._gap: dict | None = None
+        self._gaps: list[dict] = []
+        self._rewarm_left = 0
+        self._emg_training = 0  # sEMG samples received in training ticks
         self._cal_q = np.zeros((rest_n, 3))
         self._cal_chain: IntentionChain | None = None
         self._job: threading.Thread | None = None
@@ -257,32 +274,37 @@ class Session:
     # -- calibration -------------------------------------------------------------------------
 
     def _calibrate_tick(self, t: float, emg: np.ndarray, f: np.ndarray, q: np.ndarray) -> None:
-        """Collect rest samples, then contraction samples; the fits run in :meth:`_background`
-        while the robot keeps holding, and the phase moves on once each is done."""
+        """Collect rest samples, then contraction samples (``emg`` (n, k) V: the tick's sEMG
+        samples, at the stream's rate; ``f`` the tick's force); the fits run in
+        :meth:`_background` while the robot keeps holding, and the phase moves on once each is done."""
         rest_n, contr_n = self.cal_n
         ph = self._phase
+        if ph in ("rest", "contractions"):
+            i, n = self._n_cal, min(len(emg), len(self._cal_emg) - self._n_cal)
+            self._cal_emg[i:i + n] = emg[:n]
+            self._n_cal = i + n
         if ph == "rest":
-            i = self._k_state
-            self._cal_emg[i], self._cal_f[i], self._cal_q[i] = emg, f, q
-            if i + 1 == rest_n:
+            k = self._k_state
+            self._cal_f[k], self._cal_q[k] = f, q
+            if k + 1 == rest_n:
                 self._phase = "rest fit"
+                self._n_rest = self._n_cal
                 self._background(self._fit_rest)
         elif ph == "contractions":
-            k = self._k_contr
-            out = self._cal_chain.step(emg, f_sensor=f, q=q)
-            self._cal_emg[k] = emg
-            self._cal_f[k] = out[self._meas]
-            self._k_contr = k + 1
-            if k + 1 == contr_n:
+            for r in range(i, i + n):  # the calibration chain on every sample, the tick's force held
+                self._cal_fm[r] = self._cal_chain.step(self._cal_emg[r], f_sensor=f, q=q)[self._meas]
+            self._k_contr += 1
+            if self._k_contr == contr_n:
                 self._phase = "model fit"
                 self._background(self._fit)
         if self._job is None or self._job.is_alive():
             return
         self._job = None
         if self._phase == "rest fit":
-            self.writer.event(t, "calibration", f"tare and sEMG rest baseline from {rest_n} samples")
+            self.writer.event(t, "calibration", f"tare from {rest_n} force samples, sEMG rest baseline from {self._n_rest} samples")
             self.supervisor.set_force_params(self._ft_rest)
             self._phase = "contractions" if contr_n else "model fit"
+            self._n_cal = 0
             if not contr_n:
                 self._background(self._fit)
         elif self._phase == "model fit":
@@ -310,9 +332,9 @@ class Session:
 
     def _fit_rest(self) -> None:
         """Tare (chain and supervisor) and sEMG rest thresholds from the rest samples."""
-        rest_n = self.cal_n[0]
-        self._rest = (None if self.cfg.backend.source("emg") == "none" else self._cal_emg[:rest_n].copy(),
-                      self._cal_f[:rest_n].copy(), self._cal_q.copy())  # no sEMG (passive only): no baseline
+        n = self._n_rest
+        self._rest = (None if self._emg_none or n < 4 else self._cal_emg[:n].copy(),
+                      self._cal_f.copy(), self._cal_q.copy())  # no sEMG (passive only, or none arrived): no baseline
         self._cal_chain = robot_chain(self.chain_config, self.geometry).fit_rest(*self._rest)
         self._meas = self._cal_chain.layout["f_measured"]
         bias = ForceTorqueConverter(self.geometry).tare(self._rest[1], self._rest[2]).bias_
@@ -320,10 +342,10 @@ class Session:
 
     def _fit(self) -> None:
         """Fit the sEMG force models on the guided contractions and build the training loop."""
-        _, n = self.cal_n
+        n = self._n_cal if self.cal_n[1] else 0
         models: dict[str, QuadraticForceModel] = {}
         if n > 0:
-            emg, f = self._cal_emg[:n], self._cal_f[:n]
+            emg, f = self._cal_emg[:n], self._cal_fm[:n]
             rms = self.chain_config.emg_rms(emg)
             joint = self.cfg.session.joint
             if joint == "elbow":
@@ -360,13 +382,18 @@ class Session:
             extra |= F_EXTERNAL
         # the watchdog starts with the clock: a device sample from before the session start (a
         # stream opened during set-up) counts as taken at t = 0, so it goes stale input_max_age later
-        sup.check_inputs(t, e.x, max(e.t_s, 0.0), emg_new, f.x, max(f.t_s, 0.0), f_new, d.q, d.qd, max(d.t_s, 0.0),
+        raw = self._emg_block(dev.emg, e, emg_new)
+        sup.check_inputs(t, raw, max(e.t_s, 0.0), f.x, max(f.t_s, 0.0), f_new, d.q, d.qd, max(d.t_s, 0.0),
                          d.status != DRIVE_OK, estop, extra)
         if sup.warnings != self._warn_prev:
             self._warn_events(t, sup.warnings & ~W_CLIP)
-        if not sup.emg_ok and not self.loop.force_only:
-            self.loop.force_only = True
+        if not sup.emg_ok and not self._emg_latched:
+            self._emg_latched = True
             self.writer.event(t, "warning", "sEMG unusable: force-only fusion (K = 1) from now on")
+        self._emg_gap(t, e, raw)
+        use_emg = sup.emg_ok and not sup.emg_stale and not self._emg_none  # else zeros once per tick: force-only
+        blk = raw if use_emg else self._zero_blk
+        self.loop.force_only = not use_emg or self._rewarm_left > 0
         state = self.sm.state
         if not sup.tripped:
             if self._stop_request:
@@ -377,16 +404,22 @@ class Session:
         if sup.tripped:
             tau = None
         elif state is State.TRAINING:
-            tau = self.loop.tick(sup.emg_safe, f.x, d.q, d.qd, self.dt)
+            self._emg_training += len(raw)
+            tau = (self.loop.tick_block(blk, f.x, d.q, d.qd, self.dt) if use_emg
+                   else self.loop.tick(self._zero_blk[0], f.x, d.q, d.qd, self.dt))
             self.reps.update(d.q[self.j])
             self._pause_check(t, d.q)
         else:
             if state is State.CALIBRATING:
-                self._calibrate_tick(t, sup.emg_safe, f.x, d.q)
+                self._calibrate_tick(t, raw if use_emg else np.zeros_like(raw), f.x, d.q)
             elif state is State.PAUSED:
                 self._pause_check(t, d.q)
             tau = self.controller.update(self._js, self._hold, self.dt)
         self._k_state += 1
+        lp = self.loop
+        ref = lp.ref if self.sm.state is State.TRAINING else self._hold
+        if dev.drives.position_loop:  # the drives follow the target: the supervisor bounds it first
+            dev.drives.reference(sup.check_reference(t, ref.q, d.q, d.tau))
         cmd = sup.check_command(t, tau)
         c1 = time.perf_counter()
         if sup.tripped and not self._trip_handled:
@@ -394,9 +427,6 @@ class Session:
             self._on_trip(t, d.fault if d.status != DRIVE_OK else "")
         if sup.brake and not d.brake:
             dev.drives.brake(True)
-        lp = self.loop
-        ref = lp.ref if self.sm.state is State.TRAINING else self._hold
-        dev.drives.reference(ref.q)
         dev.drives.write(cmd)
         # record
         if tau is not None:
@@ -406,6 +436,7 @@ class Session:
                                                     sup.warnings, lp.force_only)
         sc[6] = (c1 - c0) * 1e6
         sc[7] = (time.perf_counter() - c0) * 1e6
+        sc[8] = len(raw)  # sEMG samples this tick delivered (to the chain unless force-only)
         if self._n < len(self._compute_us):
             self._compute_us[self._n] = sc[6]
         fill_tick_row(self._tick_buf.next_row(), sc, d.q, d.qd, ref.q, ref.qd, self._tau_ctrl, cmd, d.tau,
@@ -420,6 +451,43 @@ class Session:
             self._publish(t, d.q, ref.q, sc[6])
         if sup.safe:
             self._safe_ticks += 1
+
+    def _emg_block(self, device, e, new: bool) -> np.ndarray:
+        """(n, k) V: every sEMG sample the last read delivered, oldest first (a device input's
+        ``pending``; the sim's one sample per tick)."""
+        if hasattr(device, "pending"):
+            return device.pending()[1]
+        if not new:
+            return self._zero_blk[:0]
+        self._emg1[0] = e.x
+        return self._emg1
+
+    def _emg_gap(self, t: float, e, blk: np.ndarray) -> None:
+        """A gap: from the tick the supervisor finds the sEMG stale (force-only) to the first sample
+        back, recorded as events with its duration; then ``_rewarm_n`` samples re-warm the chain
+        (filter, envelope) in force-only before the fusion resumes (module docstring)."""
+        sup = self.supervisor
+        if self._gap is None or ("back_t_s" in self._gap and sup.emg_stale):
+            if sup.emg_stale:
+                self._rewarm_left = 0
+                self._gap = {"stale_t_s": t, "last_sample_t_s": e.t_s}
+                self._gaps.append(self._gap)
+                self.writer.event(t, "warning", f"sEMG gap: no sample since t = {e.t_s:.4f} s: force-only")
+        elif len(blk) and not sup.emg_stale and "back_t_s" not in self._gap:
+            g = self._gap
+            first = float(self.dev.emg.pending()[0][0]) if hasattr(self.dev.emg, "pending") else e.t_s
+            g.update({"back_t_s": t, "first_sample_t_s": first, "gap_ms": (first - g["last_sample_t_s"]) * 1e3})
+            self._rewarm_left = self._rewarm_n
+            self.writer.event(t, "warning", f"sEMG back after a gap of {g['gap_ms']:.1f} ms; "
+                                            f"fusion resumes after {self._rewarm_n} samples")
+        if self._rewarm_left > 0 and sup.emg_ok and not sup.emg_stale:
+            self._rewarm_left -= min(self._rewarm_left, len(blk))
+            if self._rewarm_left == 0:
+                g = self._gap
+                g["fusion_t_s"] = t
+                g["force_only_ms"] = (t - g["stale_t_s"]) * 1e3
+                self._gap = None
+                self.writer.event(t, "warning", f"sEMG fusion resumed after {g['force_only_ms']:.1f} ms force-only")
 
     @staticmethod
     def _record(buf, device, sample) -> None:
@@ -490,12 +558,15 @@ class Session:
         model = QuadraticForceModel("biceps", 1).fit(rms[:, 0], np.abs(rng.standard_normal(n)))
         loop = self._loop(robot_chain(self.chain_config, self.geometry, model).fit_rest(*rest))
         loop.tick(z, z, self.q0, z, self.dt)
+        loop.tick_block(self._emg1, z, self.q0, z, self.dt)
         chain.step(z, f_sensor=z, q=self.q0)
         self.source.reset(self.q0)
         self.controller.update(JointState(self.q0, z), Reference(self.q0, z, z), self.dt)
         self.controller.reset()
-        sup = Supervisor(self.supervisor.limits, self.dt, pack_params(self.geometry), self.dev.emg.n_channels)
-        sup.check_inputs(0.0, z, 0.0, True, z, 0.0, True, self.q0, z, 0.0, False, False)
+        sup = Supervisor(self.supervisor.limits, self.dt, pack_params(self.geometry), self.dev.emg.n_channels,
+                         self.emg_rate_hz)
+        sup.check_inputs(0.0, self._emg1, 0.0, z, 0.0, True, self.q0, z, 0.0, False, False)
+        sup.check_reference(0.0, self.q0, self.q0, z)
         sup.check_command(0.0, z)
         fill_tick_row(np.zeros(len(TICK_COLUMNS)), self._scalars, z, z, z, z, z, z, z, z, z, z)
         put_sample(np.zeros(4), 0.0, z)
@@ -567,6 +638,8 @@ class Session:
                                          if math.isfinite(self.reps.q_min) else None),
                    "lead_time_s": None, "lambda": None, "time_to_safe_stop_ms": stop_ms,
                    "warnings": describe(sup.warnings_seen, WARNINGS), "force_only": bool(self.loop.force_only),
+                   "emg_chain": {"rate_hz": self.emg_rate_hz, "samples": self.loop.emg_samples,
+                                 "received_in_training": self._emg_training, "gaps": self._gaps},
                    "force_models": {k: {"coef": m.coef_.tolist(), "r2": m.r2_} for k, m in self.force_models.items()},
                    "devices": {k: d.stats() for k, d in zip(("emg", "force", "drives"), self.dev.devices())
                                if hasattr(d, "stats")}}

@@ -26,8 +26,11 @@ class SafetyLimits(ValidatedModel):
     qdd_max_rad_s2: tuple[float, float, float] = Field((300.0, 600.0, 600.0))
     tau_max_nm: tuple[float, float, float] = Field((25.0, 6.0, 6.0))
     interaction_max_nm: tuple[float, float, float] = Field((15.0, 5.0, 5.0))
+    following_error_rad: tuple[float, float, float] = Field(
+        (0.35, 0.35, 0.35), description="drives with their own position loop (CSP): |target - q| beyond is a fault")
     force_range_n: float = Field(500.0, gt=0.0, description="rated range of the force sensor, N per axis")
-    input_max_age_ms: float = Field(20.0, gt=0.0, le=1000.0, description="watchdog: older inputs are a fault")
+    input_max_age_ms: float = Field(20.0, gt=0.0, le=1000.0,
+                                    description="watchdog: an older force or joint state is a fault; older sEMG: force-only")
     overrun_fault_ms: float = Field(50.0, gt=0.0, description="a tick started this late is a fault")
     emg_saturation_v: float = Field(0.01, gt=0.0, description="amplifier rail: |sEMG| at or above is saturated")
     emg_pop_factor: float = Field(20.0, gt=1.0, description="|sEMG| beyond this times the calibrated peak is a pop")
@@ -40,7 +43,7 @@ class SafetyLimits(ValidatedModel):
         for j in range(3):
             if not self.q_min_rad[j] < self.q_max_rad[j]:
                 raise ValueError(f"joint {j}: soft limit q_min_rad must be below q_max_rad")
-        for name in ("qd_max_rad_s", "qdd_max_rad_s2", "tau_max_nm", "interaction_max_nm"):
+        for name in ("qd_max_rad_s", "qdd_max_rad_s2", "tau_max_nm", "interaction_max_nm", "following_error_rad"):
             v = getattr(self, name)
             if not all(x > 0 and math.isfinite(x) for x in v):
                 raise ValueError(f"{name} must be positive, got {v}")

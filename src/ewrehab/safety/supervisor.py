@@ -11,14 +11,19 @@ runtime calls :meth:`Supervisor.check_inputs` before the control loop and
 
 Reactions:
 
-- faults (``F_*`` bits of :mod:`.codes`): e-stop, drive fault, a stale input (watchdog), NaN/inf or out-of-range
-  force or joint state, soft position limit, velocity, acceleration, interaction force, a
-  non-finite command, a loop overrun, a recording overflow. Any fault starts the safe stop.
+- faults (``F_*`` bits of :mod:`.codes`): e-stop, drive fault, a stale force or joint state
+  (watchdog), NaN/inf or out-of-range force or joint state, soft position limit, velocity,
+  acceleration, interaction force, a non-finite command, a loop overrun, a recording overflow;
+  for drives that close their own position loop (CSP, :meth:`Supervisor.check_reference`) a
+  following error or a reported torque actual beyond the motor torque limit. Any fault starts
+  the safe stop.
 - warnings (``W_*`` bits): sEMG flat line (electrode off), saturation, pop (far beyond the
-  calibrated range), NaN; these latch ``emg_ok = False`` (the runtime then runs force-only
-  fusion) and the sEMG handed on (``emg_safe``) reads zero from then on, so a bad sample never
-  enters the chain. A dropped sample (no new one this tick, younger than the watchdog) and a
-  command clipped to the torque limit are warnings too.
+  calibrated range), NaN, checked on every sEMG sample of the tick; these latch
+  ``emg_ok = False`` (the runtime then runs force-only fusion and no later sEMG sample reaches
+  the chain). A stale sEMG (no sample within the watchdog age: a gap) sets ``emg_stale`` while
+  it lasts: force-only, not a stop (the sEMG is not needed for safety). A dropped sample (none
+  new this tick, younger than the watchdog), a command clipped to the torque limit and a CSP
+  position target whose step was clipped to the velocity limit are warnings too.
 - the safe stop: the command ramps linearly from its last value to zero in ``stop_ms`` and the
   brakes are commanded on (``brake``); ``t_safe_s - t_trip_s`` is the time to safe stop.
 """
@@ -31,7 +36,7 @@ import numpy as np
 from numba import njit
 
 from ..sensing.force_torque import force_torque_tick
-from .codes import F_CMD, FAULTS, W_CLIP, W_EMG_BAD, describe
+from .codes import F_CMD, FAULTS, W_CLIP, W_EMG_BAD, W_EMG_STALE, describe
 from .limits import SafetyLimits
 
 # parameter vector layout (per-joint blocks of 3, then scalars)
@@ -44,9 +49,10 @@ N_ST0 = 7
 
 
 @njit(cache=True, nogil=True)
-def input_check_tick(par, ft_par, tau_int, st, emg_prev, emg_flat, now, emg, emg_t, emg_new, f, f_t, f_new, q, qd,
+def input_check_tick(par, ft_par, tau_int, st, emg_prev, emg_flat, now, emg, emg_t, f, f_t, f_new, q, qd,
                      q_t, drive_fault, estop):
-    """One tick's input checks; returns (fault bits, warning bits). ``st``, ``emg_prev`` and
+    """One tick's input checks; returns (fault bits, warning bits). ``emg`` (n, k) holds every
+    sEMG sample that arrived since the last tick (n = 0: none); ``st``, ``emg_prev`` and
     ``emg_flat`` are the supervisor's state, updated in place."""
     fault = 0
     warn = 0
@@ -60,8 +66,8 @@ def input_check_tick(par, ft_par, tau_int, st, emg_prev, emg_flat, now, emg, emg
     elif not f_new:
         warn |= 1 << 5
     if not now - emg_t <= age:
-        fault |= 1 << 3
-    elif not emg_new:
+        warn |= 1 << 7  # stale sEMG: force-only while it lasts (not needed for safety)
+    elif emg.shape[0] == 0:
         warn |= 1 << 4
     if not now - q_t <= age:
         fault |= 1 << 4
@@ -94,9 +100,9 @@ def input_check_tick(par, ft_par, tau_int, st, emg_prev, emg_flat, now, emg, emg
                 fault |= 1 << 11
         st[S_QDP + i] = qd[i]
     st[S_PRIMED] = 1.0
-    if emg_new:
-        for c in range(emg.shape[0]):
-            x = emg[c]
+    for r in range(emg.shape[0]):
+        for c in range(emg.shape[1]):
+            x = emg[r, c]
             if not math.isfinite(x):
                 warn |= 1 << 3
                 continue
@@ -112,6 +118,38 @@ def input_check_tick(par, ft_par, tau_int, st, emg_prev, emg_flat, now, emg, emg
             else:
                 emg_flat[c] = 0.0
             emg_prev[c] = x
+    return fault, warn
+
+
+@njit(cache=True, nogil=True)
+def reference_check_tick(q_ref, q, tau_act, st, step_max, follow_max, tau_max, out):
+    """The position target a drive's own loop (CSP) will follow: ``out`` = ``q_ref`` with its
+    step from the last target (``st[0:3]``, primed by ``st[3]``; else from ``q``) clipped to
+    ``step_max`` rad; returns (fault bits, warning bits): following error |q_ref - q| beyond
+    ``follow_max`` rad, the drive's torque actual ``tau_act`` beyond ``tau_max`` N*m, a
+    non-finite target or a clipped step."""
+    fault = 0
+    warn = 0
+    for j in range(3):
+        last = st[j] if st[3] > 0.0 else q[j]
+        x = q_ref[j]
+        if not math.isfinite(x):
+            fault |= 1 << 12
+            x = last
+        d = x - last
+        if d > step_max[j]:
+            x = last + step_max[j]
+            warn |= 1 << 8
+        elif d < -step_max[j]:
+            x = last - step_max[j]
+            warn |= 1 << 8
+        if abs(x - q[j]) > follow_max[j]:
+            fault |= 1 << 16
+        if not abs(tau_act[j]) <= tau_max[j]:
+            fault |= 1 << 17
+        out[j] = x
+        st[j] = x
+    st[3] = 1.0
     return fault, warn
 
 
@@ -144,7 +182,8 @@ class Supervisor:
     it. :meth:`set_emg_peak` sets the calibrated sEMG peak (V) that defines a pop.
     """
 
-    def __init__(self, limits: SafetyLimits, dt_s: float, ft_params: np.ndarray, n_emg: int = 3) -> None:
+    def __init__(self, limits: SafetyLimits, dt_s: float, ft_params: np.ndarray, n_emg: int = 3,
+                 emg_rate_hz: float | None = None) -> None:
         self.limits = limits
         self.dt_s = dt_s
         p = np.zeros(N_PAR)
@@ -153,7 +192,8 @@ class Supervisor:
         p[P_TAU:P_TAU + 3], p[P_F:P_F + 3] = limits.tau_max_nm, limits.interaction_max_nm
         p[P_FRANGE], p[P_AGE], p[P_SAT] = limits.force_range_n, limits.input_max_age_ms * 1e-3, limits.emg_saturation_v
         p[P_POP] = limits.emg_saturation_v
-        p[P_FLAT], p[P_FLATN] = limits.emg_flat_uv * 1e-6, max(1.0, round(limits.emg_flat_ms * 1e-3 / dt_s))
+        self.emg_rate_hz = 1.0 / dt_s if emg_rate_hz is None else float(emg_rate_hz)
+        p[P_FLAT], p[P_FLATN] = limits.emg_flat_uv * 1e-6, max(1.0, round(limits.emg_flat_ms * 1e-3 * self.emg_rate_hz))
         p[P_DT] = dt_s
         p[P_ALPHA] = dt_s / (dt_s + 0.005)  # 5 ms low-pass on the finite-difference acceleration
         self._par = p
@@ -164,13 +204,17 @@ class Supervisor:
         self._st = np.zeros(N_ST0)
         self._emg_prev = np.full(n_emg, np.nan)
         self._emg_flat = np.zeros(n_emg)
-        self.emg_safe = np.zeros(n_emg)
+        self._ref_st = np.zeros(4)
+        self._ref_out = np.zeros(3)
+        self._step_max = np.asarray(limits.qd_max_rad_s, dtype=np.float64) * dt_s
+        self._follow_max = np.asarray(limits.following_error_rad, dtype=np.float64)
         self._out = np.zeros(3)
         self._last = np.zeros(3)
         self._from = np.zeros(3)
         self.faults = self.warnings = 0
         self.warnings_seen = 0
         self.emg_ok = True
+        self.emg_stale = False
         self.tripped = self.safe = False
         self.trip_faults = 0
         self.trip_reason = ""
@@ -185,27 +229,49 @@ class Supervisor:
         if peak_v > 0 and math.isfinite(peak_v):
             self._par[P_POP] = min(self.limits.emg_pop_factor * peak_v, self.limits.emg_saturation_v)
 
-    def check_inputs(self, now: float, emg: np.ndarray, emg_t: float, emg_new: bool, f: np.ndarray, f_t: float,
+    def check_inputs(self, now: float, emg: np.ndarray, emg_t: float, f: np.ndarray, f_t: float,
                      f_new: bool, q: np.ndarray, qd: np.ndarray, q_t: float, drive_fault: bool, estop: bool,
                      extra_faults: int = 0) -> int:
-        """Check one tick's inputs at time ``now`` (s; ``*_t`` their acquisition times, ``*_new``
-        whether a new sample arrived). ``extra_faults``: fault bits found by the runtime
+        """Check one tick's inputs at time ``now`` (s; ``*_t`` their acquisition times): ``emg``
+        (n, n_emg) V every sEMG sample since the last tick (n = 0: none new), force ``f`` (3,) N
+        (``f_new``: a new sample), joint state. ``extra_faults``: fault bits found by the runtime
         (overrun, recording overflow, external e-stop). Returns the fault bits; a fault trips
-        the safe stop."""
-        fault, warn = input_check_tick(self._par, self._ft, self.tau_interaction, self._st, self._emg_prev, self._emg_flat, now, emg, emg_t, emg_new,
-                                       f, f_t, f_new, q, qd, q_t, drive_fault, estop)
+        the safe stop. Afterwards ``emg_ok`` (False from the first bad sEMG sample on: latched)
+        and ``emg_stale`` (the newest sEMG sample older than the watchdog: while it lasts) say
+        whether the sEMG may drive the fusion."""
+        if emg.ndim != 2 or emg.shape[1] != self.n_emg:
+            raise ValueError(f"emg must be (n, {self.n_emg}), got {emg.shape}")
+        fault, warn = input_check_tick(self._par, self._ft, self.tau_interaction, self._st, self._emg_prev, self._emg_flat,
+                                       now, emg, emg_t, f, f_t, f_new, q, qd, q_t, drive_fault, estop)
         fault |= extra_faults
         if warn & W_EMG_BAD:
             self.emg_ok = False
-        if self.emg_ok:
-            self.emg_safe[:] = emg
-        else:
-            self.emg_safe[:] = 0.0
+        self.emg_stale = bool(warn & W_EMG_STALE)
         self.faults, self.warnings = fault, warn
         self.warnings_seen |= warn
         if fault and not self.tripped:
             self._trip(now, fault, describe(fault, FAULTS))
         return fault
+
+    def check_reference(self, now: float, q_ref: np.ndarray, q: np.ndarray, tau_actual: np.ndarray) -> np.ndarray:
+        """The position target (3,) rad to send to drives that close their own position loop (CSP),
+        whatever the controller asked for: each tick's step is clipped to the velocity limit x dt
+        (a warning); a following error |target - q| beyond ``following_error_rad``, a drive's
+        reported torque ``tau_actual`` (N*m) beyond the motor torque limit, or a non-finite target
+        is a fault. Once tripped the target stays where it was (the drives stop there)."""
+        out = self._ref_out
+        if self.tripped:
+            if self._ref_st[3] == 0.0:
+                out[:] = q
+            return out
+        fault, warn = reference_check_tick(q_ref, q, tau_actual, self._ref_st, self._step_max, self._follow_max,
+                                           self._tau_max, out)
+        self.faults |= fault
+        self.warnings |= warn
+        self.warnings_seen |= warn
+        if fault:
+            self._trip(now, fault, describe(fault, FAULTS))
+        return out
 
     def _trip(self, now: float, faults: int, reason: str) -> None:
         self.tripped = True

@@ -73,9 +73,8 @@ def replay_chain(data, session):
     chain.reset()
     out = chain.process_block(emg[idx], f_sensor=np.repeat(F[rows], n, axis=0), q=np.repeat(Q[rows], n, axis=0))
     last = np.cumsum(n) - 1
-    newest = np.empty(len(rows))  # the newest output at each tick (held over ticks without a sample)
+    # the newest output at each tick, held over ticks without a sample (before the first: the reset's 0 N)
     have = np.flatnonzero(n > 0)
     pos = np.searchsorted(have, np.arange(len(rows)), side="right") - 1
-    assert pos[0] >= 0, "the first training tick had no sEMG sample"
-    newest[:] = out.fused[last[have[pos]], 0]
+    newest = np.where(pos >= 0, out.fused[last[have[np.maximum(pos, 0)]], 0], 0.0)
     return rows, tk["fused_elbow_n"][rows], newest, int(n.sum())

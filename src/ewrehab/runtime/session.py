@@ -37,7 +37,7 @@ from ..hardware.select import build_backend, check_mode
 from ..hardware.sim import SimFault, SimRobot
 from ..joints import JOINTS
 from ..plant.dynamics import PlantParams, nominal_model
-from ..safety.codes import F_EXTERNAL, F_OVERRUN, F_WRITER, W_CLIP, WARNINGS, describe
+from ..safety.codes import F_EXTERNAL, F_OVERRUN, F_WRITER, W_CLIP, W_EMG_DROP, W_FORCE_DROP, WARNINGS, describe
 from ..safety.supervisor import Supervisor
 from ..sensing.emg_force import QuadraticForceModel
 from ..sensing.force_torque import ForceTorqueConverter, pack_params
@@ -222,6 +222,10 @@ class Session:
         self._emg1 = np.zeros((1, k))
         self._zero_blk = np.zeros((1, k))
         self._emg_latched = False
+        # a tick without a new sample is normal for an input delivered in blocks (LSL chunks, UDP
+        # bursts): the bit stays in the tick's record, but it is not an event each time
+        self._warn_mask = ~(W_CLIP | (W_EMG_DROP if hasattr(self.dev.emg, "pending") else 0)
+                            | (W_FORCE_DROP if hasattr(self.dev.force, "pending") else 0))
         self._gap: dict | None = None
         self._gaps: list[dict] = []
         self._rewarm_left = 0
@@ -386,7 +390,7 @@ class Session:
         sup.check_inputs(t, raw, max(e.t_s, 0.0), f.x, max(f.t_s, 0.0), f_new, d.q, d.qd, max(d.t_s, 0.0),
                          d.status != DRIVE_OK, estop, extra)
         if sup.warnings != self._warn_prev:
-            self._warn_events(t, sup.warnings & ~W_CLIP)
+            self._warn_events(t, sup.warnings & self._warn_mask)
         if not sup.emg_ok and not self._emg_latched:
             self._emg_latched = True
             self.writer.event(t, "warning", "sEMG unusable: force-only fusion (K = 1) from now on")
@@ -550,7 +554,7 @@ class Session:
         clock starts: numba compiles or loads its caches on a kernel's first call (0.1-1 s)."""
         z = np.zeros(3)
         rng = np.random.default_rng(0)
-        n = max(self.cal_n[0], 700)
+        n = int(max(self.cal_n[0] * self.dt, 0.7) * self.emg_rate_hz)  # rest samples at the sEMG rate
         rest = (1e-5 * rng.standard_normal((n, 3)), np.ones((n, 3)), np.tile(self.q0, (n, 1)))
         chain = robot_chain(self.chain_config, self.geometry).fit_rest(*rest)
         ForceTorqueConverter(self.geometry).tare(rest[1], rest[2])

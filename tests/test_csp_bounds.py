@@ -1,0 +1,70 @@
+"""The safety supervisor bounds what CSP drives do (their own position loop computes the torque):
+a passive session on simulated CiA 402 drives on a python-can virtual bus in this process. A
+drive that starts away from the start pose is a reference jump, clipped to the velocity limit; a
+drive whose torque actual exceeds the motor torque limit, or that cannot follow, is a fault."""
+
+import canopen
+import numpy as np
+import pytest
+
+from can_drives import virtual_channel
+from ewrehab.hardware.peers.cia402_drive import run_drives
+from ewrehab.runtime.config import RunConfig, with_overrides
+from ewrehab.runtime.session import Session
+from ewrehab.runtime.state import State
+from ewrehab.safety.codes import W_REF_CLIP
+from ewrehab.storage.session_file import read_session
+
+OFFSET = 0.3  # rad: the drive starts this far from the start pose (the middle of the elbow range)
+
+
+def _run(tmp_path, drive_kw=None, offset=OFFSET, **over):
+    ch = virtual_channel()
+    net = canopen.Network()
+    net.connect(interface="virtual", channel=ch)
+    cfg = with_overrides(RunConfig(), {
+        "session.mode": "passive", "session.duration_s": 0.3, "session.rate_hz": 500.0, "session.sched_fifo": False,
+        "calibration.force_model_contractions": 0, "calibration.rest_s": 0.7,
+        "backend.robot": "canopen", "backend.can_interface": "virtual", "backend.can_channel": ch,
+        "backend.node_ids": (1, 0, 0), "backend.drive_mode": "csp", "backend.tpdo_timeout_syncs": 200,
+        "backend.heartbeat_ms": 100, "limits.overrun_fault_ms": 250.0, "limits.input_max_age_ms": 250.0, **over})
+    q0 = cfg.start_rad()[0]
+    try:
+        run_drives(net, [1], position_rad=q0 + offset, **(drive_kw or {}))
+        s = Session(cfg, tmp_path / "s")
+        r = s.run()
+    finally:
+        net.disconnect()
+    return r, read_session(tmp_path / "s"), s, q0
+
+
+def test_a_reference_jump_is_clipped_to_the_velocity_limit(tmp_path):
+    r, data, s, q0 = _run(tmp_path)
+    assert r.exit_code == 0 and not r.faults, r.reason
+    tk = data.streams["tick"]
+    t, q = tk["t_s"], tk["q_elbow_rad"]
+    assert np.any(tk["warnings"].astype(np.int64) & W_REF_CLIP)
+    v_max = s.supervisor.limits.qd_max_rad_s[0]
+    # the drive walked from q0 + 0.3 rad to the start pose no faster than the velocity limit
+    # (its TPDO positions arrive with the jitter of a shared machine: the times, not a finite difference)
+    assert q[0] > q0 + 0.25 and abs(q[np.searchsorted(t, 0.6)] - q0) < 0.02
+    t_leave, t_arrive = t[np.argmax(q < q0 + OFFSET - 0.02)], t[np.argmax(np.abs(q - q0) < 0.02)]
+    assert t_arrive - t_leave >= 0.9 * (OFFSET - 0.04) / v_max
+    assert np.max(np.abs(tk["qd_elbow_rad_s"])) < 1.3 * v_max  # the drive's own velocity (a 15 Hz loop on a ramp)
+
+@pytest.mark.parametrize("drive_kw, over, reason", [
+    # a heavy joint: the drive's loop needs more torque than the motor torque limit allows
+    ({"inertia_kgm2": 0.5}, {"limits.torque_nm": (5.0, 6.0, 6.0)}, "drive torque actual over limit"),
+    # a joint too heavy for the drive (its own 75 N m limit; ours set above it) near the low end,
+    # while the passive move goes to the high end: it cannot follow
+    ({"inertia_kgm2": 1e3}, {"offset": -OFFSET, "session.duration_s": 0.6, "modes.passive_move_s": 0.5,
+                             "limits.torque_nm": (100.0, 6.0, 6.0)},
+     "following error"),
+])
+def test_a_drive_beyond_its_bounds_is_a_fault_with_a_recorded_reason(tmp_path, drive_kw, over, reason):
+    r, data, s, _ = _run(tmp_path, drive_kw, **over)
+    assert r.state is State.FAULT and r.exit_code == 3
+    assert reason in r.faults[0]["reason"], r.faults
+    assert any(e["kind"] == "fault" and reason in e["detail"] for e in data.events)
+    assert data.meta["end"]["metrics"]["devices"]["drives"]["stop_states"] == {"1": "quick stop active"}
+    assert 0 < r.faults[0]["time_to_safe_stop_ms"] <= s.supervisor.limits.stop_ms + 5

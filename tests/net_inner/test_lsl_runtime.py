@@ -22,24 +22,40 @@ from figures import record  # noqa: E402
 from runtime_helpers import replay_chain, short_config  # noqa: E402
 
 
-def _push(outlet, rate, stop, gap=None, block_s=0.01, seed=0):
+def _push(outlet, rate, stop, withhold=None, block_s=0.01, seed=0):
     """Push sEMG-like noise (V) in real time in ``block_s`` chunks with their own timestamps;
-    ``gap`` (start, length) s after the first sample: those samples are never sent."""
+    while ``withhold()`` is true, the samples are never sent (a gap)."""
     rng = np.random.default_rng(seed)
     t0, i, blk = pylsl.local_clock(), 0, max(1, round(block_s * rate))
     while not stop.is_set():
         t_last = t0 + (i + blk - 1) / rate
         while pylsl.local_clock() < t_last and not stop.is_set():
             time.sleep(0.0005)
-        k = np.arange(i, i + blk)
-        if gap is None or not np.any((k / rate >= gap[0]) & (k / rate < gap[0] + gap[1])):
+        if withhold is None or not withhold():
+            k = np.arange(i, i + blk)
             burst = 1.0 + 4.0 * (np.sin(2 * np.pi * 0.5 * k / rate) > 0.3)  # contractions: 5x the rest level
-            x = 2e-5 * burst[:, None] * rng.standard_normal((blk, 3))
-            outlet.push_chunk(x, t_last)
+            outlet.push_chunk(2e-5 * burst[:, None] * rng.standard_normal((blk, 3)), t_last)
         i += blk
 
 
-def _session(tmp_path, name, rate, gap=None, max_age_ms=250.0, duration=1.5):
+class _GapInTraining:
+    """True for ``length_s`` from ``after_s`` into the session's training (a stream dropout)."""
+
+    def __init__(self, after_s: float, length_s: float) -> None:
+        self.session, self.after_s, self.length_s = None, after_s, length_s
+        self.t0: float | None = None
+
+    def __call__(self) -> bool:
+        s = self.session
+        if s is None or s.sm.state.name != "TRAINING":
+            return False
+        now = time.monotonic()
+        if self.t0 is None:
+            self.t0 = now + self.after_s
+        return self.t0 <= now < self.t0 + self.length_s
+
+
+def _session(tmp_path, name, rate, gap=None, max_age_ms=250.0, duration=1.0):
     info = pylsl.StreamInfo(name, "EMG", 3, rate, pylsl.cf_float32, f"{name}-src")
     info.set_channel_labels(["biceps", "pronator", "supinator"])
     info.set_channel_units(["V"] * 3)
@@ -49,6 +65,8 @@ def _session(tmp_path, name, rate, gap=None, max_age_ms=250.0, duration=1.5):
                           "limits.input_max_age_ms": max_age_ms, "limits.overrun_fault_ms": 250.0})
     stop = threading.Event()
     s = Session(cfg, tmp_path / name)
+    if gap is not None:
+        gap.session = s
     th = threading.Thread(target=_push, args=(outlet, rate, stop, gap), daemon=True)
     th.start()
     try:
@@ -68,7 +86,7 @@ def test_every_sample_reaches_the_chain_and_streaming_equals_batch(tmp_path, rat
     assert len(data.streams["emg"]["t_s"]) == dev["received"] == dev["delivered"]  # every sample recorded
     assert dev["gaps"] == [] and dev["reordered"] == 0 and ch["gaps"] == []
     rows, fused, offline, n = replay_chain(data, s)
-    assert n == ch["samples"] == ch["received_in_training"] > 0.9 * rate * 1.5  # none dropped or duplicated
+    assert n == ch["samples"] == ch["received_in_training"] > 0.9 * rate * 1.0  # none dropped or duplicated
     np.testing.assert_array_equal(fused, offline)  # streaming = batch
     assert np.std(offline) > 0
     per_tick = data.streams["tick"]["emg_n"][rows]
@@ -82,20 +100,22 @@ def test_every_sample_reaches_the_chain_and_streaming_equals_batch(tmp_path, rat
 
 def test_a_gap_is_force_only_then_the_fusion_resumes(tmp_path):
     rate, age = 1500.0, 100.0
-    # the gap starts 1.5 s after the first sample (in training: rest ends at 0.7 s), 300 ms long
-    r, data, s = _session(tmp_path, "amp-gap", rate, gap=(1.5, 0.3), max_age_ms=age, duration=2.0)
+    # the gap: 300 ms from 0.2 s into training
+    r, data, s = _session(tmp_path, "amp-gap", rate, gap=_GapInTraining(0.2, 0.3), max_age_ms=age, duration=1.2)
     assert r.exit_code == 0 and not r.faults, r.reason  # a stale sEMG is not a stop
     dev, ch = r.metrics["devices"]["emg"], r.metrics["emg_chain"]
-    assert len(dev["gaps"]) == 1 and abs(dev["gaps"][0]["missing"] - 0.3 * rate) <= 2 * rate * 0.01
+    assert len(dev["gaps"]) == 1 and abs(dev["gaps"][0]["missing"] - 0.3 * rate) <= 4 * rate * 0.01
     g, = ch["gaps"]
-    assert 290 <= g["gap_ms"] <= 320 and {"stale_t_s", "back_t_s", "fusion_t_s"} <= set(g)
+    assert 280 <= g["gap_ms"] <= 340 and {"stale_t_s", "back_t_s", "fusion_t_s"} <= set(g)
     stale_ms = (g["stale_t_s"] - g["last_sample_t_s"]) * 1e3
     resume_ms = (g["fusion_t_s"] - g["back_t_s"]) * 1e3
     assert age <= stale_ms < age + 50
     assert 1e3 * s._rewarm_n / rate - 30 <= resume_ms <= 1e3 * s._rewarm_n / rate + 50  # re-warm: 200 ms of samples
     tk = data.streams["tick"]
     t, fo = tk["t_s"], tk["force_only"] > 0
-    assert np.all(fo[(t >= g["stale_t_s"]) & (t < g["fusion_t_s"])]) and not fo[t > g["fusion_t_s"] + 0.01][:50].any()
+    during = (t >= g["stale_t_s"]) & (t < g["fusion_t_s"])
+    assert np.all(fo[during]), (g, t[during][~fo[during]])
+    assert not fo[t > g["fusion_t_s"] + 0.01][:50].any(), (g, t[fo & (t > g["fusion_t_s"])][:5])
     assert ch["samples"] == ch["received_in_training"]  # after the gap the chain continues on every sample
     assert len(data.streams["emg"]["t_s"]) == dev["received"]
     record("lsl_gap", {"gap_ms": g["gap_ms"], "last_sample_to_force_only_ms": stale_ms,

@@ -314,6 +314,7 @@ class Session:
         elif self._phase == "model fit":
             if self._emg_peak > 0:
                 self.supervisor.set_emg_peak(self._emg_peak)
+            self._fitted.force_only = self.loop.force_only
             self.loop = self._fitted
             self.loop.reset(self._hold.q)
             self._phase = "done"

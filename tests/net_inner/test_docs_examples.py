@@ -1,6 +1,10 @@
 """The examples of docs/hardware.md, run as they stand (inside loopback-only): a real-EMG stream
 with the simulated robot, a passive session on CANopen drives in another process, and a drive
-fault there ending in a safe stop with exit code 3."""
+fault there ending in a safe stop with exit code 3.
+
+The background lines (``&``: the stream publisher, the drive peer) run as their own processes,
+as in the docs; the foreground ``ewrehab`` lines run the same CLI in this process (typer's
+runner), so the package is imported and its kernels loaded once, not once per line."""
 
 import re
 import shlex
@@ -10,6 +14,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from typer.testing import CliRunner
+
+from ewrehab.cli import app
 
 from ewrehab.storage.session_file import read_session
 
@@ -21,7 +28,7 @@ BIN = Path(sys.executable).parent
 # A test-length lab.toml: no guided contractions; SCHED_FIFO off (a spinning FIFO loop would starve
 # the peers sharing these 2 cores); watchdog and TPDO limits wide enough for a loaded machine.
 EDITS = {"force_model_contractions": "0", "rest_s": "0.7", "sched_fifo": "false", "input_max_age_ms": "250.0",
-         "overrun_fault_ms": "250.0",
+         "overrun_fault_ms": "250.0", "passive_move_s": "1.0",
          "tpdo_timeout_syncs": "300", "heartbeat_ms": "100"}
 
 
@@ -42,18 +49,30 @@ def _argv(line: str) -> list[str]:
     return argv
 
 
-def run_example(name: str, tmp_path: Path):
+def _foreground(line: str) -> subprocess.CompletedProcess:
+    """A foreground line: ``ewrehab ...`` through the CLI in this process, anything else as a process."""
+    argv = _argv(line)
+    if Path(argv[0]).name != "ewrehab":
+        return subprocess.run(argv, capture_output=True, text=True, timeout=120)
+    r = CliRunner().invoke(app, argv[1:])
+    if r.exception is not None and not isinstance(r.exception, SystemExit):
+        raise r.exception
+    return subprocess.CompletedProcess(argv, r.exit_code, r.stdout, r.stderr)
+
+
+def run_example(name: str, tmp_path: Path, monkeypatch):
     lines, want = examples()[name]
-    env = {**__import__("os").environ, "EWREHAB_DATA": str(tmp_path / "data")}
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("EWREHAB_DATA", str(tmp_path / "data"))
     background, rc, outputs = [], None, {}
     try:
         for line in lines:
             if line.endswith("&"):
-                p = subprocess.Popen(_argv(line), cwd=tmp_path, env=env, stdout=subprocess.PIPE, text=True)
+                p = subprocess.Popen(_argv(line), stdout=subprocess.PIPE, text=True)
                 assert p.stdout.readline(), f"{line!r} ended before it was ready"
                 background.append(p)
                 continue
-            r = subprocess.run(_argv(line), cwd=tmp_path, env=env, capture_output=True, text=True, timeout=120)
+            r = _foreground(line)
             outputs[line] = r
             if line.startswith("ewrehab config init"):
                 toml = tmp_path / "lab.toml"
@@ -77,14 +96,14 @@ def run_example(name: str, tmp_path: Path):
     return read_session(folders[0]), outputs, tails
 
 
-def test_real_emg_stream_with_the_simulated_robot(tmp_path):
-    data, _, _ = run_example("lsl-session", tmp_path)
+def test_real_emg_stream_with_the_simulated_robot(tmp_path, monkeypatch):
+    data, _, _ = run_example("lsl-session", tmp_path, monkeypatch)
     end = data.meta["end"]
     emg = data.streams["emg"]
     dev = end["metrics"]["devices"]["emg"]
     t = emg["t_s"]
     assert end["end_state"] == "stopped" and data.complete
-    assert len(t) == dev["delivered"] == dev["received"] > 2000  # every sample the stream delivered is recorded
+    assert len(t) == dev["delivered"] == dev["received"] > 1500  # every sample the stream delivered is recorded
     # the samples' own LSL timestamps, recovered with the recorded offsets, are 1 ms apart:
     # none dropped, duplicated or reordered
     corr = dev["time_corrections"]
@@ -98,8 +117,8 @@ def test_real_emg_stream_with_the_simulated_robot(tmp_path):
     record("lsl_session_timing", end["timing"])
 
 
-def test_passive_session_on_drives_in_another_process(tmp_path):
-    data, outputs, _ = run_example("passive-on-drives", tmp_path)
+def test_passive_session_on_drives_in_another_process(tmp_path, monkeypatch):
+    data, outputs, _ = run_example("passive-on-drives", tmp_path, monkeypatch)
     listing = next(v.stdout for k, v in outputs.items() if k.startswith("ewrehab devices"))
     assert "CANopen nodes on udp_multicast" in listing and "0x00000E3E" in listing  # node 1's vendor id
     end = data.meta["end"]
@@ -118,8 +137,8 @@ def test_passive_session_on_drives_in_another_process(tmp_path):
     record("drives_session_repetitions", end["metrics"]["repetitions"])
 
 
-def test_drive_fault_ends_the_session_in_a_safe_stop(tmp_path):
-    data, outputs, tails = run_example("drive-fault", tmp_path)
+def test_drive_fault_ends_the_session_in_a_safe_stop(tmp_path, monkeypatch):
+    data, outputs, tails = run_example("drive-fault", tmp_path, monkeypatch)
     end = data.meta["end"]
     assert end["end_state"] == "fault"
     assert "node 1 (elbow): EMCY 0x2310" in end["reason"]

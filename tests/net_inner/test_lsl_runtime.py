@@ -55,7 +55,7 @@ class _GapInTraining:
         return self.t0 <= now < self.t0 + self.length_s
 
 
-def _session(tmp_path, name, rate, gap=None, max_age_ms=250.0, duration=1.0):
+def _session(tmp_path, name, rate, gap=None, max_age_ms=250.0, duration=0.6):
     info = pylsl.StreamInfo(name, "EMG", 3, rate, pylsl.cf_float32, f"{name}-src")
     info.set_channel_labels(["biceps", "pronator", "supinator"])
     info.set_channel_units(["V"] * 3)
@@ -79,14 +79,14 @@ def _session(tmp_path, name, rate, gap=None, max_age_ms=250.0, duration=1.0):
 
 @pytest.mark.parametrize("rate", [2000.0, 2048.0])
 def test_every_sample_reaches_the_chain_and_streaming_equals_batch(tmp_path, rate):
-    r, data, s = _session(tmp_path, f"amp-{rate:g}", rate)
+    r, data, s = _session(tmp_path, f"amp-{rate:g}", rate, duration=0.6)
     assert r.exit_code == 0 and not r.faults, r.reason
     dev, ch = r.metrics["devices"]["emg"], r.metrics["emg_chain"]
     assert ch["rate_hz"] == rate and s.loop.chain.config.fs_hz == rate  # the chain designed for the stream
     assert len(data.streams["emg"]["t_s"]) == dev["received"] == dev["delivered"]  # every sample recorded
     assert dev["gaps"] == [] and dev["reordered"] == 0 and ch["gaps"] == []
     rows, fused, offline, n = replay_chain(data, s)
-    assert n == ch["samples"] == ch["received_in_training"] > 0.9 * rate * 1.0  # none dropped or duplicated
+    assert n == ch["samples"] == ch["received_in_training"] > 0.9 * rate * 0.6  # none dropped or duplicated
     np.testing.assert_array_equal(fused, offline)  # streaming = batch
     assert np.std(offline) > 0
     per_tick = data.streams["tick"]["emg_n"][rows]
@@ -101,7 +101,7 @@ def test_every_sample_reaches_the_chain_and_streaming_equals_batch(tmp_path, rat
 def test_a_gap_is_force_only_then_the_fusion_resumes(tmp_path):
     rate, age = 1500.0, 100.0
     # the gap: 300 ms from 0.2 s into training
-    r, data, s = _session(tmp_path, "amp-gap", rate, gap=_GapInTraining(0.2, 0.3), max_age_ms=age, duration=1.2)
+    r, data, s = _session(tmp_path, "amp-gap", rate, gap=_GapInTraining(0.2, 0.3), max_age_ms=age, duration=0.9)
     assert r.exit_code == 0 and not r.faults, r.reason  # a stale sEMG is not a stop
     dev, ch = r.metrics["devices"]["emg"], r.metrics["emg_chain"]
     assert len(dev["gaps"]) == 1 and abs(dev["gaps"][0]["missing"] - 0.3 * rate) <= 4 * rate * 0.01

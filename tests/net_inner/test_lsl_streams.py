@@ -134,8 +134,10 @@ def test_devices_lists_the_streams():
 
     o = _outlet("amp-listed", 8, 2048, units=["uV"] * 8)  # noqa: F841
     seen = set()
-    for _ in range(3):  # one resolve round may miss a stream
+    for _ in range(3):  # one resolve round may miss a stream: try again only then
         r = CliRunner().invoke(app, ["devices", "--json", "--wait", "1"])
         assert r.exit_code == 0, r.output
         seen |= {(s["name"], s["type"], s["channels"], s["rate_hz"]) for s in json.loads(r.output)["lsl"]}
+        if ("amp-listed", "EMG", 8, 2048.0) in seen:
+            break
     assert ("amp-listed", "EMG", 8, 2048.0) in seen

@@ -26,9 +26,10 @@ from figures import record  # noqa: E402
 REPO = Path(__file__).resolve().parents[2]
 BIN = Path(sys.executable).parent
 # A test-length lab.toml: no guided contractions; SCHED_FIFO off (a spinning FIFO loop would starve
-# the peers sharing these 2 cores); watchdog and TPDO limits wide enough for a loaded machine.
+# the peers sharing these 2 cores); watchdog, TPDO and LSL resolve limits wide enough for a loaded
+# machine (the session resolves the stream right after the publisher said it was ready).
 EDITS = {"force_model_contractions": "0", "rest_s": "0.7", "sched_fifo": "false", "input_max_age_ms": "250.0",
-         "overrun_fault_ms": "250.0", "passive_move_s": "1.0",
+         "overrun_fault_ms": "250.0", "passive_move_s": "1.0", "lsl_timeout_s": "20.0",
          "tpdo_timeout_syncs": "300", "heartbeat_ms": "100"}
 
 

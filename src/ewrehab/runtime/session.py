@@ -221,6 +221,7 @@ class Session:
         self._emg_none = cfg.backend.source("emg") == "none"
         self._emg1 = np.zeros((1, k))
         self._zero_blk = np.zeros((1, k))
+        self._no_emg = self._zero_blk[:0]
         self._emg_latched = False
         # a tick without a new sample is normal for an input delivered in blocks (LSL chunks, UDP
         # bursts): the bit stays in the tick's record, but it is not an event each time
@@ -463,14 +464,14 @@ class Session:
         if hasattr(device, "pending"):
             return device.pending()[1]
         if not new:
-            return self._zero_blk[:0]
+            return self._no_emg
         self._emg1[0] = e.x
         return self._emg1
 
     def _emg_gap(self, t: float, e, blk: np.ndarray) -> None:
         """A gap: from the tick the supervisor finds the sEMG stale (force-only) to the first sample
         back, recorded as events with its duration; then ``_rewarm_n`` samples re-warm the chain
-        (filter, envelope) in force-only before the fusion resumes (module docstring)."""
+        (filter, envelope) in force-only before the fusion resumes (docs/runtime.md, "sEMG gap")."""
         sup = self.supervisor
         if self._gap is None or ("back_t_s" in self._gap and sup.emg_stale):
             if sup.emg_stale:

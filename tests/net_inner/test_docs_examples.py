@@ -29,7 +29,7 @@ BIN = Path(sys.executable).parent
 # the peers sharing these 2 cores); watchdog, TPDO and LSL resolve limits wide enough for a loaded
 # machine (the session resolves the stream right after the publisher said it was ready).
 EDITS = {"force_model_contractions": "0", "rest_s": "0.7", "sched_fifo": "false", "input_max_age_ms": "250.0",
-         "overrun_fault_ms": "250.0", "passive_move_s": "1.0", "lsl_timeout_s": "20.0",
+         "overrun_fault_ms": "250.0", "lsl_timeout_s": "20.0",
          "tpdo_timeout_syncs": "300", "heartbeat_ms": "100"}
 
 

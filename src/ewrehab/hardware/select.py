@@ -9,8 +9,8 @@ neither sEMG nor force); a device backend needs real time. A ``none`` input read
 always current and never new (so nothing is recorded for it and the watchdog stays quiet).
 
 Device inputs are opened when the backend is built (the session needs their rates for its
-recording); every sample they deliver is handed to the recording through ``pending``; the loop
-uses the newest at each tick. Times are mapped to the runtime clock with the offset between it
+recording); every sample they deliver is handed to the recording (and, for sEMG, to the fusion
+chain, sample by sample) through ``pending``; ``read`` gives the newest. Times are mapped to the runtime clock with the offset between it
 and ``time.monotonic`` (taken once: both are CLOCK_MONOTONIC on Linux).
 """
 

@@ -230,7 +230,7 @@ class Session:
         self._gap: dict | None = None
         self._gaps: list[dict] = []
         self._rewarm_left = 0
-        self._emg_training = 0  # sEMG samples received in training ticks
+        self._emg_training = self._emg_chain = 0  # sEMG samples received in training ticks / run by the chain
         self._cal_q = np.zeros((rest_n, 3))
         self._cal_chain: IntentionChain | None = None
         self._job: threading.Thread | None = None
@@ -411,8 +411,11 @@ class Session:
             tau = None
         elif state is State.TRAINING:
             self._emg_training += len(raw)
-            tau = (self.loop.tick_block(blk, f.x, d.q, d.qd, self.dt) if use_emg
-                   else self.loop.tick(self._zero_blk[0], f.x, d.q, d.qd, self.dt))
+            if use_emg:
+                self._emg_chain += len(blk)
+                tau = self.loop.tick_block(blk, f.x, d.q, d.qd, self.dt)
+            else:
+                tau = self.loop.tick(self._zero_blk[0], f.x, d.q, d.qd, self.dt)
             self.reps.update(d.q[self.j])
             self._pause_check(t, d.q)
         else:
@@ -644,7 +647,7 @@ class Session:
                                          if math.isfinite(self.reps.q_min) else None),
                    "lead_time_s": None, "lambda": None, "time_to_safe_stop_ms": stop_ms,
                    "warnings": describe(sup.warnings_seen, WARNINGS), "force_only": bool(self.loop.force_only),
-                   "emg_chain": {"rate_hz": self.emg_rate_hz, "samples": self.loop.emg_samples,
+                   "emg_chain": {"rate_hz": self.emg_rate_hz, "samples": self._emg_chain,
                                  "received_in_training": self._emg_training, "gaps": self._gaps},
                    "force_models": {k: {"coef": m.coef_.tolist(), "r2": m.r2_} for k, m in self.force_models.items()},
                    "devices": {k: d.stats() for k, d in zip(("emg", "force", "drives"), self.dev.devices())

@@ -238,7 +238,7 @@ _COMMENTS = {
     "limits.torque_nm": "motor torque command limit per joint, N m (commands are clipped)",
     "limits.interaction_nm": "interaction torque limit per joint from the handle force, N m",
     "limits.force_range_n": "the force sensor's rated range per axis, N",
-    "limits.input_max_age_ms": "watchdog: an input older than this is a fault, ms",
+    "limits.input_max_age_ms": "watchdog, ms: an older force or joint state is a fault; older sEMG: force-only",
     "limits.overrun_fault_ms": "a tick starting this late is a fault, ms (hypervisor stalls reach tens of ms)",
     "limits.emg_saturation_mv": "sEMG amplifier rail, mV",
     "limits.emg_pop_factor": "sEMG beyond this times its calibrated peak is an electrode pop",

@@ -55,14 +55,15 @@ class _GapInTraining:
         return self.t0 <= now < self.t0 + self.length_s
 
 
-def _session(tmp_path, name, rate, gap=None, max_age_ms=250.0, duration=0.6):
+def _session(tmp_path, name, rate, gap=None, max_age_ms=250.0, duration=0.6, contractions=0):
     info = pylsl.StreamInfo(name, "EMG", 3, rate, pylsl.cf_float32, f"{name}-src")
     info.set_channel_labels(["biceps", "pronator", "supinator"])
     info.set_channel_units(["V"] * 3)
     outlet = pylsl.StreamOutlet(info)
     cfg = short_config(**{"session.realtime": True, "session.sched_fifo": False, "session.mode": "active",
                           "session.duration_s": duration, "backend.emg": f"lsl:{name}",
-                          "limits.input_max_age_ms": max_age_ms, "limits.overrun_fault_ms": 250.0})
+                          "limits.input_max_age_ms": max_age_ms, "limits.overrun_fault_ms": 250.0,
+                          "calibration.force_model_contractions": contractions})
     stop = threading.Event()
     s = Session(cfg, tmp_path / name)
     if gap is not None:
@@ -77,14 +78,17 @@ def _session(tmp_path, name, rate, gap=None, max_age_ms=250.0, duration=0.6):
     return r, read_session(tmp_path / name), s
 
 
-@pytest.mark.parametrize("rate", [2000.0, 2048.0])
-def test_every_sample_reaches_the_chain_and_streaming_equals_batch(tmp_path, rate):
-    r, data, s = _session(tmp_path, f"amp-{rate:g}", rate, duration=0.6)
+@pytest.mark.parametrize("rate, contractions", [(2000.0, 0), (2048.0, 1)])
+def test_every_sample_reaches_the_chain_and_streaming_equals_batch(tmp_path, rate, contractions):
+    """At 2048 Hz with a guided contraction: the force model is fitted on the stream's samples
+    (the calibration chain on every one of them) and the training chain has an sEMG term."""
+    r, data, s = _session(tmp_path, f"amp-{rate:g}", rate, duration=0.6, contractions=contractions)
     assert r.exit_code == 0 and not r.faults, r.reason
     dev, ch = r.metrics["devices"]["emg"], r.metrics["emg_chain"]
     assert ch["rate_hz"] == rate and s.loop.chain.config.fs_hz == rate  # the chain designed for the stream
     assert len(data.streams["emg"]["t_s"]) == dev["received"] == dev["delivered"]  # every sample recorded
     assert dev["gaps"] == [] and dev["reordered"] == 0 and ch["gaps"] == []
+    assert len(r.metrics["force_models"]) == contractions
     rows, fused, offline, n = replay_chain(data, s)
     assert n == ch["samples"] == ch["received_in_training"] > 0.9 * rate * 0.6  # none dropped or duplicated
     np.testing.assert_array_equal(fused, offline)  # streaming = batch

@@ -24,14 +24,14 @@ from runtime_helpers import replay_chain, short_config  # noqa: E402
 
 def _push(outlet, rate, stop, withhold=None, block_s=0.01, seed=0):
     """Push sEMG-like noise (V) in real time in ``block_s`` chunks with their own timestamps;
-    while ``withhold()`` is true, the samples are never sent (a gap)."""
+    a block for which ``withhold(first sample index, rate)`` is true is never sent (a gap)."""
     rng = np.random.default_rng(seed)
     t0, i, blk = pylsl.local_clock(), 0, max(1, round(block_s * rate))
     while not stop.is_set():
         t_last = t0 + (i + blk - 1) / rate
         while pylsl.local_clock() < t_last and not stop.is_set():
             time.sleep(0.0005)
-        if withhold is None or not withhold():
+        if withhold is None or not withhold(i, rate):
             k = np.arange(i, i + blk)
             burst = 1.0 + 4.0 * (np.sin(2 * np.pi * 0.5 * k / rate) > 0.3)  # contractions: 5x the rest level
             outlet.push_chunk(2e-5 * burst[:, None] * rng.standard_normal((blk, 3)), t_last)
@@ -39,20 +39,25 @@ def _push(outlet, rate, stop, withhold=None, block_s=0.01, seed=0):
 
 
 class _GapInTraining:
-    """True for ``length_s`` from ``after_s`` into the session's training (a stream dropout)."""
+    """A stream dropout of ``length_s`` of samples (counted in stream samples, so a pusher running
+    late does not lengthen it), from the first block pushed ``after_s`` into the session's training."""
 
     def __init__(self, after_s: float, length_s: float) -> None:
         self.session, self.after_s, self.length_s = None, after_s, length_s
-        self.t0: float | None = None
+        self.t_start: float | None = None
+        self.k0: int | None = None
 
-    def __call__(self) -> bool:
+    def __call__(self, i: int, rate: float) -> bool:
         s = self.session
-        if s is None or s.sm.state.name != "TRAINING":
-            return False
-        now = time.monotonic()
-        if self.t0 is None:
-            self.t0 = now + self.after_s
-        return self.t0 <= now < self.t0 + self.length_s
+        if self.k0 is None:
+            if s is None or s.sm.state.name != "TRAINING":
+                return False
+            now = time.monotonic()
+            self.t_start = self.t_start or now + self.after_s
+            if now < self.t_start:
+                return False
+            self.k0 = i
+        return self.k0 <= i < self.k0 + round(self.length_s * rate)
 
 
 def _session(tmp_path, name, rate, gap=None, max_age_ms=250.0, duration=0.6, contractions=0):
@@ -108,7 +113,7 @@ def test_a_gap_is_force_only_then_the_fusion_resumes(tmp_path):
     r, data, s = _session(tmp_path, "amp-gap", rate, gap=_GapInTraining(0.2, 0.3), max_age_ms=age, duration=0.9)
     assert r.exit_code == 0 and not r.faults, r.reason  # a stale sEMG is not a stop
     dev, ch = r.metrics["devices"]["emg"], r.metrics["emg_chain"]
-    assert len(dev["gaps"]) == 1 and abs(dev["gaps"][0]["missing"] - 0.3 * rate) <= 4 * rate * 0.01
+    assert len(dev["gaps"]) == 1 and dev["gaps"][0]["missing"] == round(0.3 * rate)
     g, = ch["gaps"]
     assert 280 <= g["gap_ms"] <= 340 and {"stale_t_s", "back_t_s", "fusion_t_s"} <= set(g)
     stale_ms = (g["stale_t_s"] - g["last_sample_t_s"]) * 1e3

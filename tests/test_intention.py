@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from ewrehab.errors import UserInputError
-from ewrehab.experiments.metrics import Segment, evaluate_fusion, segments_from_events
+from ewrehab.fusion.indicators import Segment, evaluate_fusion, segments_from_events
 from ewrehab.fusion.intention import IntentionDetector, detect_intention
 
 

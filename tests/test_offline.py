@@ -338,7 +338,7 @@ def test_fuse_in_small_blocks_equals_one_block(rec, tmp_path):
 
 def test_fuse_matches_the_whole_recording_chain(rec):
     """The streamed indicators equal those computed on the whole arrays, as fuse did before."""
-    from ewrehab.experiments.metrics import evaluate_fusion, segments_from_events
+    from ewrehab.fusion.indicators import evaluate_fusion, segments_from_events
     from ewrehab.fusion.intention import detect_intention
     from ewrehab.io.recordings import load_recording
 

@@ -96,3 +96,25 @@ def test_minimum_jerk_repetitions_stream_the_blend():
     q = np.array([src.update(np.zeros(3), 1e-3).q[0] for _ in range(500)])
     s, _, _ = minimum_jerk(np.arange(1, 501) / 500)
     np.testing.assert_allclose(q, -1.0 + 0.5 * s, atol=1e-12)
+
+
+def test_session_lead_time_is_eq31_on_the_recorded_fused_and_measured_force(sessions):
+    """The session's lead (fused against measured, per training tick) equals the batch detector
+    and Eq 31 run afterwards on the recorded columns (streaming = batch)."""
+    from ewrehab.fusion.indicators import cycle_leads, segments_from_events
+    from ewrehab.fusion.intention import detect_intention
+
+    for mode in ("active", "active-assist"):
+        r, tk, s = sessions[mode]
+        m = r.metrics
+        assert m["cycles"] >= 1 and m["lead_time_s"] is not None
+        det = s.loop.chain.detectors[0]
+        kw = dict(threshold=det.threshold, hysteresis=det.hysteresis, min_duration_ms=det.min_duration_ms,
+                  bidirectional=det.bidirectional)
+        n = len(tk["t_s"])
+        segs = [segments_from_events(detect_intention(tk[c], 1e3, **kw)[1], n / 1e3)
+                for c in ("fused_elbow_n", "measured_elbow_n")]
+        leads = cycle_leads(*segs)
+        assert len(leads) == m["cycles"] and len(segs[0]) - len(leads) == m["false_onsets"]
+        assert m["lead_time_s"] == pytest.approx(np.mean([c.lead_s for c in leads]), abs=1e-12)
+        assert m["start_lead_s"] == pytest.approx(np.mean([c.start_lead_s for c in leads]), abs=1e-12)

@@ -8,7 +8,7 @@ import pytest
 from typer.testing import CliRunner
 
 from ewrehab.cli import app
-from ewrehab.experiments.metrics import Segment
+from ewrehab.fusion.indicators import Segment
 from ewrehab.experiments.sweep import PREMATURE_S, Score, motion_proxy
 from ewrehab.fusion.chain import PRESETS, ChainConfig, FusedChannel, IntentionChain
 from ewrehab.sensing.emg_filter import filter_emg

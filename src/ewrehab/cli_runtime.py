@@ -44,7 +44,9 @@ def _summary(console: Console, result, folder: Path, session_id: str) -> None:
     m = result.metrics
     rng = m['range_reached_deg']
     reached = "n/a" if rng is None else " to ".join(f"{v:.1f}" for v in rng)
-    console.print(f"  repetitions {m['repetitions']}, range reached {reached} deg, "
+    lead = ("n/a" if m.get("lead_time_s") is None
+            else f"{m['lead_time_s'] * 1e3:.1f} ms over {m['cycles']} cycles ({m['false_onsets']} false onsets)")
+    console.print(f"  repetitions {m['repetitions']}, range reached {reached} deg, lead time {lead}, "
                   f"time to safe stop {m['time_to_safe_stop_ms']:.1f} ms", highlight=False)
     for f in result.faults:
         console.print(f"  fault at {f['t_s']:.3f} s: {f['reason']}; safe stop in {f['time_to_safe_stop_ms']:.1f} ms",

@@ -25,7 +25,7 @@ import pandas as pd
 import pyarrow as pa
 import pyarrow.csv as pa_csv
 from .errors import UserInputError
-from .experiments.metrics import FusionIndicators, evaluate_fusion, segments_from_events
+from .fusion.indicators import FusionIndicators, evaluate_fusion, segments_from_events
 from .fusion.chain import ChainConfig, FusedChannel, IntentionChain
 from .fusion.intention import IntentionDetector
 from .io.atomic import atomic_paths, refuse_overwrite, write_json

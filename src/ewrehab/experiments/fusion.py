@@ -29,7 +29,7 @@ from ..fusion.intention import detect_intention
 from ..sensing.emg_force import QuadraticForceModel
 from ..subject.protocol import ProtocolConfig
 from ..subject.virtual import SubjectRecording, VirtualSubject
-from .metrics import FusionIndicators, Segment, evaluate_fusion, segments_from_events
+from ..fusion.indicators import FusionIndicators, Segment, evaluate_fusion, segments_from_events
 
 PAPER_TABLE1 = [
     {"gain": 0.3, "start_force_n": 0.90, "end_force_n": 2.84, "duration_s": 0.953},

@@ -42,7 +42,7 @@ from ..sensing.emg_force import QuadraticForceModel
 from ..subject.virtual import SubjectParams, VirtualSubject
 from ..validated import ValidatedModel
 from .fusion import (calibration_split, fit_elbow_model, force_only_segments, run_elbow_chain)
-from .metrics import CycleLead, Segment, overlap, segments_from_events
+from ..fusion.indicators import CycleLead, Segment, overlap, segments_from_events
 
 PREMATURE_S = 0.4
 PROXY_PEAK_N = 20.0

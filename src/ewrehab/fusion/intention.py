@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-from ..arrays import as_float, vector
+from ..arrays import as_float
 from ..errors import UserInputError
 
 # state layout: [active_dir, cand_dir, cand_count, cand_cross_idx, prev_value, sample_idx]
@@ -131,6 +131,7 @@ class IntentionDetector:
         self.state = np.zeros(6)
         self.state[_PREV] = np.nan
         self.events: list[IntentEvent] = []
+        self._x1, self._intent1, self._rows1 = np.empty(1), np.empty(1, dtype=np.int64), np.empty((1, 3))
 
     def _collect(self, rows: np.ndarray) -> list[IntentEvent]:
         new = [IntentEvent("start" if r[0] > 0 else "stop", int(r[1]), float(r[2]) / self.fs_hz) for r in rows]
@@ -139,11 +140,10 @@ class IntentionDetector:
 
     def step(self, v: float) -> int:
         """One sample; returns the confirmed intent (-1, 0, +1). Events go to ``events``."""
-        intent = np.empty(1, dtype=np.int64)
-        rows = np.empty((1, 3))
-        n = intention_block(self.state, self.params, vector(v, 1, "force sample"), intent, rows)
-        self._collect(rows[:n])
-        return int(intent[0])
+        self._x1[0] = v  # a scalar: no shape to check; the buffers are reused (no allocation per sample)
+        if intention_block(self.state, self.params, self._x1, self._intent1, self._rows1):
+            self._collect(self._rows1)
+        return int(self._intent1[0])
 
     def process_block(self, x: np.ndarray) -> np.ndarray:
         """A (n,) block; returns the intent per sample and appends events."""

@@ -32,6 +32,7 @@ from ..control.loop import CompliantLoop
 from ..control.reference import AssistedRepetitions, MinimumJerkRepetitions, ResistedAdmittance
 from ..control.types import JointState, Reference
 from ..fusion.chain import ChainConfig, IntentionChain, robot_chain
+from ..fusion.indicators import LeadMeter
 from ..hardware.base import DRIVE_OK
 from ..hardware.select import build_backend, check_mode
 from ..hardware.sim import SimFault, SimRobot
@@ -187,6 +188,11 @@ class Session:
         self.source = self._reference_source()
         self.loop = self._loop(robot_chain(self.chain_config, self.geometry))
         self.reps = RepetitionCounter(*self.range[self.j])
+        # Eq 31 for the session: the joint's fused force against its measured force, per training tick
+        det = self.loop.chain.detectors[self.j]
+        self.lead = None if cfg.backend.source("emg") == "none" else LeadMeter(
+            s.rate_hz, threshold=det.threshold, hysteresis=det.hysteresis, min_duration_ms=det.min_duration_ms,
+            bidirectional=det.bidirectional)
         self.snapshot = snapshot
         self.folder = Path(folder)
         self.writer = SessionWriter(self.folder, streams(self.dev.emg.rate_hz, self.dev.force.rate_hz, s.rate_hz),
@@ -419,6 +425,8 @@ class Session:
             else:
                 tau = self.loop.tick(self._zero_blk[0], f.x, d.q, d.qd, self.dt)
             self.reps.update(d.q[self.j])
+            if self.lead is not None:
+                self.lead.update(self.loop.fused[self.j], self.loop.measured[self.j])
             self._pause_check(t, d.q)
         else:
             if state is State.CALIBRATING:
@@ -571,6 +579,7 @@ class Session:
         loop.tick(z, z, self.q0, z, self.dt)
         loop.tick_block(self._emg1, z, self.q0, z, self.dt)
         chain.step(z, f_sensor=z, q=self.q0)
+        LeadMeter(1.0 / self.dt).update(0.0, 0.0)
         self.source.reset(self.q0)
         self.controller.update(JointState(self.q0, z), Reference(self.q0, z, z), self.dt)
         self.controller.reset()
@@ -647,7 +656,7 @@ class Session:
         metrics = {"repetitions": self.reps.count,
                    "range_reached_deg": ([math.degrees(self.reps.q_min), math.degrees(self.reps.q_max)]
                                          if math.isfinite(self.reps.q_min) else None),
-                   "lead_time_s": None, "lambda": None, "time_to_safe_stop_ms": stop_ms,
+                   **(self.lead.result() if self.lead is not None else {"lead_time_s": None}), "lambda": None, "time_to_safe_stop_ms": stop_ms,
                    "warnings": describe(sup.warnings_seen, WARNINGS), "force_only": bool(self.loop.force_only),
                    "emg_chain": {"rate_hz": self.emg_rate_hz, "samples": self._emg_chain,
                                  "received_in_training": self._emg_training, "gaps": self._gaps},

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..fusion.intention import IntentEvent
+from .intention import IntentEvent, IntentionDetector
 
 
 @dataclass(frozen=True)
@@ -104,6 +104,13 @@ class FusionIndicators:
     leads: tuple[CycleLead, ...]
 
 
+def cycle_leads(fused: list[Segment], force_only: list[Segment],
+                pairs: list[tuple[int, int]] | None = None) -> tuple[CycleLead, ...]:
+    """The leads of the matched cycles (``pairs`` from :func:`match_segments`, matched here if None)."""
+    pairs = match_segments(fused, force_only) if pairs is None else pairs
+    return tuple(CycleLead(fused[i], force_only[j]) for i, j in pairs)
+
+
 def evaluate_fusion(t_s: np.ndarray, measured_n: np.ndarray, fused: list[Segment],
                     force_only: list[Segment]) -> FusionIndicators:
     """Table 1 indicators and Eq 31 lead for fused segments against force-only segments.
@@ -113,7 +120,7 @@ def evaluate_fusion(t_s: np.ndarray, measured_n: np.ndarray, fused: list[Segment
     false onsets.
     """
     pairs = match_segments(fused, force_only)
-    leads = tuple(CycleLead(fused[i], force_only[j]) for i, j in pairs)
+    leads = cycle_leads(fused, force_only, pairs)
     matched = [fused[i] for i, _ in pairs]
     nan = float("nan")
     if matched:
@@ -127,3 +134,34 @@ def evaluate_fusion(t_s: np.ndarray, measured_n: np.ndarray, fused: list[Segment
         row = (nan, nan, nan)
         lead = (nan, nan, nan)
     return FusionIndicators(*row, *lead, cycles=len(pairs), false_onsets=len(fused) - len(pairs), leads=leads)
+
+
+class LeadMeter:
+    """Eq 31's lead of a live session, streaming: the fused and the measured handle force (N) of
+    one joint go, once per control tick at ``fs_hz``, through two detectors of the same
+    parameters (those of :class:`~ewrehab.fusion.intention.IntentionDetector`), and
+    :meth:`result` scores the fused segments against the force-only ones as
+    :func:`evaluate_fusion` does for the fusion experiment. Times are from the first update, s."""
+
+    def __init__(self, fs_hz: float, **detector) -> None:
+        self.fs_hz = fs_hz
+        self.fused = IntentionDetector(fs_hz, **detector)
+        self.measured = IntentionDetector(fs_hz, **detector)
+        self.n = 0
+
+    def update(self, fused_n: float, measured_n: float) -> None:
+        """One tick's fused and measured force, N."""
+        self.fused.step(fused_n)
+        self.measured.step(measured_n)
+        self.n += 1
+
+    def result(self) -> dict:
+        """Mean lead and its start and end parts (s; None without a matched cycle), matched
+        cycles, and false onsets (fused segments with no force-only counterpart)."""
+        t_end = self.n / self.fs_hz
+        fused = segments_from_events(self.fused.events, t_end)
+        leads = cycle_leads(fused, segments_from_events(self.measured.events, t_end))
+        mean = (lambda f: float(np.mean([f(c) for c in leads])) if leads else None)  # noqa: E731
+        return {"lead_time_s": mean(lambda c: c.lead_s), "start_lead_s": mean(lambda c: c.start_lead_s),
+                "end_lead_s": mean(lambda c: c.end_lead_s), "cycles": len(leads),
+                "false_onsets": len(fused) - len(leads)}

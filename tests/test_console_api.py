@@ -175,7 +175,9 @@ def test_commands_follow_the_state_machine_and_a_closed_live_page_is_a_pause(tmp
     data = read_session(folder)
     ev = [(e["t_s"], e["kind"], e["detail"]) for e in data.events]
     lost = next(t for t, k, d in ev if k == "console" and "live page closed" in d)
-    held = next(t for t, k, d in ev if k == "state" and d.startswith("training -> paused") and t >= lost)
+    # the console's event is stamped when the worker takes the command, the transition with the
+    # time of the tick that applies it, which may have begun up to one period before
+    held = next(t for t, k, d in ev if k == "state" and d.startswith("training -> paused") and t >= lost - 1e-3)
     stop_ms = data.meta["config"]["limits"]["stop_ms"]
     print(f"closed live page: hold {1e3 * (held - lost):.1f} ms after the console's hold (stop time {stop_ms} ms)")
     assert held - lost <= stop_ms * 1e-3

@@ -140,7 +140,10 @@ class IntentionDetector:
 
     def step(self, v: float) -> int:
         """One sample; returns the confirmed intent (-1, 0, +1). Events go to ``events``."""
-        self._x1[0] = v  # a scalar: no shape to check; the buffers are reused (no allocation per sample)
+        try:  # the buffers are reused: no allocation per sample
+            self._x1[0] = v
+        except (TypeError, ValueError):
+            raise UserInputError(f"a force sample is one number, got shape {np.shape(v)}") from None
         if intention_block(self.state, self.params, self._x1, self._intent1, self._rows1):
             self._collect(self._rows1)
         return int(self._intent1[0])

@@ -55,8 +55,11 @@ def subject_stepper(subject: VirtualSubject) -> Callable[[np.ndarray], tuple[np.
     return subject.step_arrays
 
 
-def _new_subject(seed: int, joint: str, cycles: int, fs_hz: float, emd_s: float | None = None) -> VirtualSubject:
-    params = None if emd_s is None else SubjectParams.draw(seed, emd_s=emd_s)
+def _new_subject(seed: int, joint: str, cycles: int, fs_hz: float, emd_s: float | None = None,
+                 params: SubjectParams | None = None) -> VirtualSubject:
+    """The subject of ``seed`` (``params`` if given, else drawn, with ``emd_s`` if given) in active training."""
+    if emd_s is not None:
+        params = (params or SubjectParams.draw(seed)).model_copy(update={"emd_s": emd_s})
     subj = VirtualSubject(seed=seed, params=params, protocol=ProtocolConfig(mode="active_training", joint=joint))
     subj.start(fs_hz=fs_hz, closed_loop=True)
     return subj
@@ -68,10 +71,12 @@ def session_ticks(subject: VirtualSubject, cycles: int) -> int:
 
 
 def calibrate_models(seed: int, joint: str, plant: ArmPlant, controller, cycles: int,
-                     chain_config: ChainConfig, emd_s: float | None = None) -> dict[str, QuadraticForceModel]:
-    """Isometric calibration: the robot holds the start pose; fit RMS -> measured force per muscle."""
+                     chain_config: ChainConfig, emd_s: float | None = None,
+                     params: SubjectParams | None = None) -> dict[str, QuadraticForceModel]:
+    """Isometric calibration: the robot holds the start pose; fit RMS -> measured force per muscle
+    (``params``: the subject, whose calibration trial has its own noise, seed + 1000)."""
     fs = 1.0 / plant.dt
-    subj = _new_subject(seed + 1000, joint, cycles, fs, emd_s)
+    subj = _new_subject(seed + 1000, joint, cycles, fs, emd_s, params)
     n = session_ticks(subj, cycles)
     hold = np.repeat(Q0[None, :], n, axis=0)
     chain = robot_chain(chain_config.model_copy(update={"gain": 1.0}), plant.params.geometry)
@@ -146,11 +151,12 @@ ADMITTANCE = AdmittanceParams(m_a=(0.2, 0.05, 0.05), b_a=(2.0, 0.8, 0.5))
 def run_configuration(seed: int, joint: str, plant: ArmPlant, controller, chain_config: ChainConfig,
                       models: dict[str, QuadraticForceModel], cycles: int,
                       admittance: AdmittanceParams = ADMITTANCE, keep_log: bool = False,
-                      emd_s: float | None = None) -> DelayResult:
-    """One active-training session of ``joint``; delays and peak jerk of that joint."""
+                      emd_s: float | None = None, params: SubjectParams | None = None) -> DelayResult:
+    """One active-training session of ``joint``; delays and peak jerk of that joint (``params``:
+    the subject, drawn from ``seed`` when None)."""
     fs = 1.0 / plant.dt
     j = JOINTS.index(joint)
-    subj = _new_subject(seed, joint, cycles, fs, emd_s)
+    subj = _new_subject(seed, joint, cycles, fs, emd_s, params)
     n = session_ticks(subj, cycles)
     chain = robot_chain(chain_config, plant.params.geometry, models.get("biceps"), models.get("supinator"),
                         models.get("pronator"))

@@ -28,7 +28,7 @@ from ..fusion.chain import ChainConfig, ChainOutput, FusedChannel, IntentionChai
 from ..fusion.intention import detect_intention
 from ..sensing.emg_force import QuadraticForceModel
 from ..subject.protocol import ProtocolConfig
-from ..subject.virtual import SubjectRecording, VirtualSubject
+from ..subject.virtual import SubjectParams, SubjectRecording, VirtualSubject
 from .metrics import FusionIndicators, Segment, evaluate_fusion, segments_from_events
 
 PAPER_TABLE1 = [
@@ -54,6 +54,7 @@ class FusionExperimentConfig(ValidatedModel):
     naive_gain: float | None = Field(0.4, description="gain of the per-sample ablation; None skips it")
     chain: ChainConfig = ChainConfig(min_duration_ms=20.0)
     protocol: ProtocolConfig = ProtocolConfig()
+    subject: SubjectParams | None = Field(None, description="the subject's parameters; None draws them from seed")
 
     @model_validator(mode="after")
     def _enough_cycles(self) -> "FusionExperimentConfig":
@@ -157,7 +158,7 @@ def run_fusion_experiment(config: FusionExperimentConfig = FusionExperimentConfi
                           progress: Callable[[int], None] | None = None) -> FusionResult:
     """Simulate, calibrate and evaluate; ``progress(n)`` is called with samples processed."""
     cc = config.chain
-    subject = VirtualSubject(seed=config.seed, protocol=config.protocol)
+    subject = VirtualSubject(seed=config.seed, params=config.subject, protocol=config.protocol)
     rec = subject.simulate(n_cycles=config.cycles, fs_hz=cc.fs_hz)
     fs = rec.fs_hz
     rest, cal, eval_start = calibration_split(rec, config.calibration_cycles)

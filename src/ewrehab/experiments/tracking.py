@@ -37,7 +37,7 @@ from ..plant.dynamics import PlantParams, realistic_params
 from ..plant.mujoco_arm import ArmPlant
 from ..control.types import JOINTS
 from ..fusion.chain import ChainConfig, robot_chain
-from .session import SessionLog, run_session
+from .session import SessionLog, SubjectStep, run_session
 from .trajectories import minimum_jerk_sequence, reference_signal
 
 CONTROLLERS = {"PD": PD, "AF-PID": AFPID, "DE-SMC": DESMC, "DE-SMC-BL": DESMCBL}
@@ -101,11 +101,12 @@ RATE_REF_S = 0.01  # torque-rate normaliser: the full torque limit in 10 ms
 MODEL_ERROR = 0.2  # lumped model error of the controllers' nominal model
 
 
-def simulate_tracking(controller, scenario: Scenario, plant: ArmPlant) -> SessionLog:
-    """One closed-loop run of ``controller`` on ``scenario``."""
+def simulate_tracking(controller, scenario: Scenario, plant: ArmPlant, subject: SubjectStep | None = None) -> SessionLog:
+    """One closed-loop run of ``controller`` on ``scenario``; ``subject`` (a closed-loop subject's
+    step) puts its muscle torques on the arm, else the arm is passive."""
     chain = robot_chain(ChainConfig(fs_hz=1.0 / plant.dt), plant.params.geometry)
     loop = CompliantLoop(chain, TrajectorySource(scenario.q, scenario.qd, scenario.qdd), controller, joint_channels={})
-    return run_session(loop, plant, len(scenario.q), scenario.q[0], disturbance=scenario.dist)
+    return run_session(loop, plant, len(scenario.q), scenario.q[0], subject=subject, disturbance=scenario.dist)
 
 
 def torque_rate(log: SessionLog) -> np.ndarray:

@@ -4,7 +4,8 @@ The default is the paper's pulse-force mode: cycles of about 1 s, each one force
 (smooth rise, hold, release, relaxed gap), a rest after every 10 cycles, the elbow moving
 from -80 deg to -45 deg during each pulse. ``mode="radioulnar_alternating"`` alternates
 supination and pronation pulses instead, so the radioulnar chain can be exercised.
-``mode="active_training"`` (compliance-control experiment, paper section 4.2) alternates
+``mode="passive"`` is the relaxed patient a robot moves (closed loop): no voluntary drive, only
+reflexes and tremor. ``mode="active_training"`` (compliance-control experiment, paper section 4.2) alternates
 pulses of intended torque in both directions of one ``joint`` (elbow flexion/extension, wrist
 abduction/adduction, supination/pronation); the robot plant moves the joint (closed loop).
 
@@ -49,7 +50,7 @@ class ProtocolConfig(ValidatedModel):
     ``mode="active_training"`` only: one cycle is one pulse, +1 and -1 in turn.
     """
 
-    mode: Literal["elbow_pulse", "radioulnar_alternating", "active_training"] = "elbow_pulse"
+    mode: Literal["elbow_pulse", "radioulnar_alternating", "active_training", "passive"] = "elbow_pulse"
     joint: Literal["elbow", "wrist", "radioulnar"] = "elbow"
     training_torque_nm: tuple[float, float, float] = (3.0, 0.5, 0.3)
     cycle_period_s: float = Field(1.0, gt=0.2, le=10.0)
@@ -126,6 +127,8 @@ class PulseSchedule:
                 direction = 1.0 if cycle_no % 2 == 0 else -1.0
                 muscle = muscle_for(p.joint if p.mode == "active_training" else "radioulnar", direction)
             drive = min(1.0, (target / self.max_torque_nm[muscle]) ** (1.0 / self.force_exponent[muscle]))
+            if p.mode == "passive":  # relaxed: the schedule keeps its draws, the subject intends nothing
+                drive = 0.0
             rows[k] = (t, t + d[0], t + d[0] + d[1], t + d[0] + d[1] + d[2], t + sum(d), drive, muscle, direction)
             t += sum(d)
         self.table = np.vstack([self.table, rows])

@@ -48,13 +48,15 @@ P_FS, P_TAU_ACT, P_TAU_DEACT, P_TWITCH, P_COACT, P_E_HALF, P_T_REC, P_AMP_GAIN =
 P_MAINS_HZ, P_MODE, P_ALPHA0, P_ALPHA1, P_BETA, P_GAMMA0, P_GAMMA_AMP, P_REF_TORQUE = range(8, 16)
 P_SENSOR_SIGMA, P_SENSOR_RES = 16, 17
 P_BIAS, P_WEIGHT = 18, 21  # sensor bias (3, N, sensor frame), handle weight m_h g (3, N, in {O})
-N_PAR = 24
-MP_TMAX, MP_EXPO, MP_JOINT, MP_SIGN = range(4)  # per muscle (rows of MUSCLES)
-N_MP = 4
+P_SP_MU, P_TREM_A, P_TREM_HZ = 24, 25, 26  # stretch-reflex velocity sensitivity (s); tremor excitation, Hz
+P_Q_REST = 27  # rest pose (3, rad): the stretch reflex's angles count from it
+N_PAR = 30
+MP_TMAX, MP_EXPO, MP_JOINT, MP_SIGN, MP_SP_GAIN, MP_SP_LAMBDA = range(6)  # per muscle (rows of MUSCLES)
+N_MP = 6
 C_GAIN, C_BASE, C_MAINS_A, C_MAINS_PH, C_DRIFT_REST, C_DRIFT_MOT = range(6)  # per sEMG channel / muscle
 N_CHP = 6
-S_I, S_K, S_PTR, S_Q0 = 0, 1, 2, 3  # sample index, cycle pointer, delay-line pointer, previous q (3)
-N_ST = 6
+S_I, S_K, S_PTR, S_Q0, S_QD = 0, 1, 2, 3, 6  # sample index, cycle pointer, delay-line pointer, q (3), qd (3)
+N_ST = 9
 M_ACT, M_EFFORT, M_TW1, M_TW2 = range(4)
 # Columns of one output row: the muscle part (closed and open loop), then the open-loop part.
 O_EMG, O_TAU, O_DRIVE, O_ACT, O_FATIGUE, O_INTENDED, O_DIRECTION = 0, 3, 6, 12, 18, 21, 24
@@ -63,7 +65,7 @@ O_Q, O_FSENS, O_FTRUE, O_HANDLE = 25, 28, 31, 34
 N_OUT = 35
 N_PHYS = 12  # physiology normals per sample: fresh-spectrum (3), fatigued-spectrum (3), baseline (3), drift (3)
 N_WHITE = 15  # open loop: the physiology normals, then sensor noise (3)
-MODES = {"elbow_pulse": 0, "radioulnar_alternating": 1, "active_training": 2}
+MODES = {"elbow_pulse": 0, "radioulnar_alternating": 1, "active_training": 2, "passive": 3}
 MODE_TRAINING = 2
 NOISE_BLOCK_ROWS = 4096  # samples of normals ``step`` draws at a time
 _F64 = np.dtype(np.float64)
@@ -110,6 +112,13 @@ class SubjectParams(ValidatedModel):
     sensor_bias_n: Vec3 = (0.0, 0.0, 0.0)
     torque_only_max_torque_nm: Vec3 = (40.0, 11.0, 9.0)
     torque_only_force_exponent: Vec3 = (1.4, 1.4, 1.4)
+    # Impairments (docs/virtual_subject.md, "Impairments"); the defaults are a healthy subject and
+    # are never drawn by ``draw`` (ewrehab.subject.population draws impaired ones).
+    spastic_gain_per_rad: Vec3 = Field((0.0, 0.0, 0.0), description="stretch-reflex excitation per rad beyond the threshold")
+    spastic_threshold_rad: Vec3 = Field((0.0, 0.0, 0.0), description="TSRT: stretch past the rest pose where the reflex starts at rest, rad")
+    spastic_velocity_s: float = Field(0.0, ge=0.0, le=1.0, description="TSRT velocity sensitivity mu, s")
+    tremor_excitation: float = Field(0.0, ge=0.0, le=0.5, description="peak tremor excitation of each muscle, 0..1")
+    tremor_hz: float = Field(5.0, gt=0.0, le=20.0)
 
     @model_validator(mode="after")
     def _check_ranges(self) -> "SubjectParams":
@@ -125,6 +134,8 @@ class SubjectParams(ValidatedModel):
         )  # fmt: skip
         if min(nonneg) < 0:
             raise ValueError("sEMG gains, noise levels and crosstalk must be non-negative")
+        if min(self.spastic_gain_per_rad) < 0:
+            raise ValueError("spastic_gain_per_rad must be non-negative")
         return self
 
     @classmethod
@@ -287,6 +298,27 @@ def handle_force_for_torques(ftp: np.ndarray, q: np.ndarray, tau: np.ndarray, f:
 
 
 @njit(cache=True, nogil=True)
+def involuntary_excitation(par, mp, st, j, tremor):
+    """Excitation (0..) of muscle ``j`` that the subject does not intend, from the joint state of
+    the previous sample (``st[S_Q0]`` rad, ``st[S_QD]`` rad/s): the stretch reflex of the tonic
+    stretch reflex threshold model (Feldman; Levin & Feldman 1994), gain * [x - lambda + mu v]+
+    with x, v the muscle's stretch angle past the rest pose and its stretch velocity, and the
+    tremor ``tremor`` = A sin(2 pi f t) on the muscles that pull their joint in its sign."""
+    k = int(mp[j, MP_JOINT])
+    s = mp[j, MP_SIGN]
+    e = 0.0
+    g = mp[j, MP_SP_GAIN]
+    if g > 0.0:
+        x = -s * (st[S_Q0 + k] - par[P_Q_REST + k])
+        r = g * (x - mp[j, MP_SP_LAMBDA] - s * par[P_SP_MU] * st[S_QD + k])
+        if r > 0.0:
+            e += r
+    if s * tremor > 0.0:
+        e += s * tremor
+    return e
+
+
+@njit(cache=True, nogil=True)
 def muscle_tick(par, mp, sched, st, mus, buf, out):
     """Drive, activation, fatigue and joint torques of the six muscles at sample ``st[S_I]``;
     mutates the state arrays and writes the columns O_TAU (N m), O_DRIVE, O_ACT (6 each),
@@ -300,6 +332,7 @@ def muscle_tick(par, mp, sched, st, mus, buf, out):
     L = buf.shape[1]
     ptr = int(st[S_PTR])
     rd = (ptr + 1) % L
+    tremor = par[P_TREM_A] * math.sin(2.0 * math.pi * par[P_TREM_HZ] * t) if par[P_TREM_A] > 0.0 else 0.0
     for j in range(N_MUS):
         if j == prim:
             u = u_int
@@ -307,6 +340,9 @@ def muscle_tick(par, mp, sched, st, mus, buf, out):
             u = par[P_COACT] * u_int
         else:
             u = 0.0
+        extra = involuntary_excitation(par, mp, st, j, tremor)
+        if extra > 0.0:
+            u = min(1.0, u + extra)
         a = mus[M_ACT, j]
         if u > a:
             tau = par[P_TAU_ACT] * (0.5 + 1.5 * a)
@@ -391,6 +427,7 @@ def subject_tick(par, mp, chp, xtalk, ftp, sched, sos_fr, sos_fa, sos_dr, st, mu
         d = q[j] - st[S_Q0 + j]
         speed += d * d
         st[S_Q0 + j] = q[j]
+        st[S_QD + j] = d * fs
         out[O_Q + j] = q[j]
     speed = math.sqrt(speed) * fs
     emg_tick(par, chp, xtalk, sos_fr, sos_fa, sos_dr, st, mus, z_fr, z_fa, z_dr, w, speed, out)
@@ -423,6 +460,10 @@ def closed_loop_tick(par, mp, chp, xtalk, sched, sos_fr, sos_fa, sos_dr, st, mus
     muscle_tick(par, mp, sched, st, mus, buf, out)
     speed = math.sqrt(qd[0] * qd[0] + qd[1] * qd[1] + qd[2] * qd[2])
     emg_tick(par, chp, xtalk, sos_fr, sos_fa, sos_dr, st, mus, z_fr, z_fa, z_dr, w, speed, out)
+    dt = 1.0 / par[P_FS]
+    for j in range(3):  # the joint state the next sample's reflex sees: qd given, q integrated from it
+        st[S_Q0 + j] += qd[j] * dt
+        st[S_QD + j] = qd[j]
     st[S_I] += 1.0
 
 
@@ -682,8 +723,8 @@ class VirtualSubject:
         if not (math.isfinite(fs_hz) and fs_hz > 0):
             raise UserInputError(f"sampling rate must be positive, got {fs_hz} Hz")
         sp, su, pr = self.params, self.setup, self.protocol
-        if pr.mode == "active_training" and not closed_loop:
-            raise UserInputError("active_training needs a plant to move the joint: start(fs_hz, closed_loop=True)")
+        if pr.mode in ("active_training", "passive") and not closed_loop:
+            raise UserInputError(f"{pr.mode} needs a plant to move the joint: start(fs_hz, closed_loop=True)")
         _, rng_sched, rng_phys, rng_sensor = _streams(self.seed)
         q0 = self.rest_pose()
         ref = self.reference_torque_nm()
@@ -691,6 +732,7 @@ class VirtualSubject:
         mp[:, MP_TMAX] = sp.max_torque_nm + sp.torque_only_max_torque_nm
         mp[:, MP_EXPO] = sp.force_exponent + sp.torque_only_force_exponent
         mp[:, MP_JOINT], mp[:, MP_SIGN] = MUSCLE_JOINT, MUSCLE_SIGN
+        mp[:, MP_SP_GAIN], mp[:, MP_SP_LAMBDA] = sp.spastic_gain_per_rad + (0.0,) * 3, sp.spastic_threshold_rad + (0.0,) * 3
         self.schedule = PulseSchedule(pr, rng_sched, sp.period_scale, ref, mp[:, MP_TMAX], mp[:, MP_EXPO])
         ftp = pack_params(su.geometry)
         par = np.zeros(N_PAR)
@@ -704,6 +746,8 @@ class VirtualSubject:
         par[P_SENSOR_SIGMA], par[P_SENSOR_RES] = su.sensor_noise_n, su.sensor_resolution_n
         par[P_BIAS : P_BIAS + 3] = sp.sensor_bias_n
         par[P_WEIGHT : P_WEIGHT + 3] = ftp[FT_WEIGHT]
+        par[P_SP_MU], par[P_TREM_A], par[P_TREM_HZ] = sp.spastic_velocity_s, sp.tremor_excitation, sp.tremor_hz
+        par[P_Q_REST : P_Q_REST + 3] = q0
         chp = np.zeros((N_EMG, N_CHP))
         chp[:, C_GAIN], chp[:, C_BASE], chp[:, C_MAINS_A] = sp.emg_peak_rms_v, sp.baseline_noise_v, sp.mains_amplitude_v
         chp[:, C_MAINS_PH], chp[:, C_DRIFT_REST] = sp.mains_phase_rad, sp.drift_rest_v

@@ -460,3 +460,4 @@ from . import cli_sweep  # noqa: E402,F401  (registers `ewrehab sweep`)
 from .cli_sessions import register as _register_sessions  # noqa: E402
 
 _register_sessions(app, user_errors)
+from . import cli_study  # noqa: E402,F401  (registers `ewrehab study`)

@@ -1,0 +1,160 @@
+"""Studies over populations: local and dask give the same results, a killed dask worker loses no
+finished subject, a study resumes from what is written, the --json shape, bootstrap CIs, and
+the IPSO tuner's swarms through an engine. Tiny quick fusion studies (a few seconds each)."""
+import json
+import os
+import signal
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from ewrehab.cli import app
+from ewrehab.control.ipso import IPSO
+from ewrehab.errors import UserInputError
+from ewrehab.experiments.engine import LocalEngine, make_engine
+from ewrehab.experiments.study import Study, StudyConfig, bootstrap_ci, summarize
+
+distributed = pytest.importorskip("distributed")
+from ewrehab.experiments.engine import DaskEngine  # noqa: E402
+
+runner = CliRunner()
+PROFILES = ("healthy", "stroke", "tremor")
+
+
+def _cfg(n: int = 3, **kw) -> StudyConfig:
+    return StudyConfig(experiment="fusion", subjects=n, seed=5, profiles=PROFILES, quick=True, **kw)
+
+
+def _run(cfg: StudyConfig, out, engine, on_done=None) -> list[dict]:
+    st = Study(cfg, out)
+    with engine:
+        st.prepare(engine)
+        st.run(engine, on_done)
+    return st.results()
+
+
+@pytest.fixture(scope="module")
+def local_results(tmp_path_factory):
+    return _run(_cfg(4), tmp_path_factory.mktemp("local"), LocalEngine(1))
+
+
+def test_local_and_dask_give_identical_results(local_results, tmp_path):
+    got = _run(_cfg(4), tmp_path, DaskEngine(workers=2))
+    assert got == local_results
+    assert [r["index"] for r in got] == [0, 1, 2, 3]
+    assert [r["profile"] for r in got] == ["healthy", "stroke", "tremor", "healthy"]
+    rows = got[0]["rows"]
+    assert {r["controller"] for r in rows} == {"fused K=0.4", "force only"}
+    assert all(np.isfinite(r["lead_time_ms"]) for r in rows)
+
+
+def test_killed_dask_worker_loses_no_finished_subject(local_results, tmp_path):
+    written, killed = {}, []
+
+    def kill_one_worker(res):
+        written[res["index"]] = (tmp_path / "subjects" / f"{res['index']:06d}.json").read_bytes()
+        if not killed:  # mid-study: the other subjects are running or waiting
+            killed.append(next(iter(eng.client.run(os.getpid).values())))
+            os.kill(killed[0], signal.SIGKILL)
+
+    st = Study(_cfg(4), tmp_path)
+    with DaskEngine(workers=2) as eng:
+        st.prepare(eng)
+        st.run(eng, kill_one_worker)
+        assert killed and killed[0] not in eng.client.run(os.getpid).values()  # it did die
+    got = st.results()
+    assert got == local_results  # the killed worker's subject ran again elsewhere
+    for k, data in written.items():  # and nothing finished was rewritten or lost
+        assert (tmp_path / "subjects" / f"{k:06d}.json").read_bytes() == data
+
+
+def test_study_resumes_from_written_subjects(local_results, tmp_path):
+    ran = []
+    with pytest.raises(KeyboardInterrupt):  # Ctrl-C after the first subject
+        def stop(res):
+            ran.append(res["index"])
+            raise KeyboardInterrupt
+        _run(_cfg(4), tmp_path, LocalEngine(1), stop)
+    assert ran == [0] and sorted(p.name for p in (tmp_path / "subjects").iterdir()) == ["000000.json"]
+    assert not list(tmp_path.rglob("*.part*"))  # no partial file left
+    ran.clear()
+    got = _run(_cfg(4), tmp_path, LocalEngine(1), lambda r: ran.append(r["index"]))
+    assert ran == [1, 2, 3] and got == local_results
+    ran.clear()
+    _run(_cfg(5), tmp_path, LocalEngine(1), lambda r: ran.append(r["index"]))  # extended by one
+    assert ran == [4]
+    with pytest.raises(UserInputError, match="another study"):  # another seed into the same folder
+        _run(StudyConfig(experiment="fusion", subjects=2, seed=6, profiles=PROFILES, quick=True), tmp_path,
+             LocalEngine(1))
+
+
+def test_cli_json_shape_and_same_seed_same_output(tmp_path):
+    args = ["study", "--subjects", "2", "--quick", "--profiles", "healthy,weak", "--workers", "1", "--seed", "2", "--json"]
+    a = runner.invoke(app, args + ["--out", str(tmp_path / "a")])
+    b = runner.invoke(app, args + ["--out", str(tmp_path / "b")])
+    assert a.exit_code == 0, a.output
+    ja, jb = json.loads(a.stdout), json.loads(b.stdout)
+    assert set(ja) == {"subjects", "summary"} and ja == jb
+    assert [s["index"] for s in ja["subjects"]] == [0, 1]
+    assert [s["profile"] for s in ja["subjects"]] == ["healthy", "weak"]
+    table = ja["summary"]["table"]
+    assert {(r["controller"], r["profile"]) for r in table} >= {("fused K=0.4", "all"), ("force only", "weak")}
+    row = next(r for r in table if r["controller"] == "fused K=0.4" and r["profile"] == "all")
+    assert row["lead_time_ms"]["n"] == 2 and len(row["lead_time_ms"]["ci95"]) == 2
+    assert (tmp_path / "a" / "index.html").is_file() and (tmp_path / "a" / "summary.json").is_file()
+    assert list((tmp_path / "a").glob("dist_lead_time_ms_elbow.png"))
+
+
+@pytest.mark.parametrize("args,needle", [
+    (["--experiment", "gait"], "experiment"),
+    (["--profiles", "healthy,bogus"], "unknown profile bogus"),
+    (["--engine", "ray"], "--engine must be one of"),
+    (["--address", "tcp://127.0.0.1:1"], "--address needs --engine dask"),
+    (["--subjects", "0"], "subjects"),
+])
+def test_cli_bad_input_is_one_line_and_exit_2(tmp_path, args, needle):
+    r = runner.invoke(app, ["study", "--quick", "--out", str(tmp_path / "s")] + args)
+    assert r.exit_code == 2, r.output
+    assert needle in r.stderr and "Traceback" not in r.output
+    assert len(r.stderr.strip().splitlines()) == 1
+
+
+def test_unreachable_scheduler_is_a_user_error():
+    with pytest.raises(UserInputError, match="cannot reach a dask scheduler"):
+        with make_engine("dask", address="tcp://127.0.0.1:9"):
+            pass
+
+
+def test_bootstrap_ci_brackets_the_mean_and_is_seeded():
+    x = np.random.default_rng(0).normal(3.0, 1.0, 50)
+    lo, hi = bootstrap_ci(x, np.random.default_rng(1))
+    assert lo < x.mean() < hi and hi - lo < 1.0
+    assert (lo, hi) == bootstrap_ci(x, np.random.default_rng(1))
+    assert np.isnan(bootstrap_ci(np.array([1.0]), np.random.default_rng(0))).all()
+    s = summarize([{"index": 0, "profile": "healthy", "rows": [{"controller": "c", "joint": "elbow", "m": 1.0}]},
+                   {"index": 1, "profile": "healthy", "rows": [{"controller": "c", "joint": "elbow", "m": None}]},
+                   {"index": 2, "profile": "weak", "error": "no cycles"}])
+    assert s["subjects"] == 3 and s["errors"] == [{"index": 2, "error": "no cycles"}]
+    assert s["table"][0]["m"]["n"] == 1 and s["table"][0]["m"]["mean"] == 1.0
+
+
+def _sphere(x):
+    return float(np.sum((np.asarray(x) - 0.3) ** 2))
+
+
+@pytest.mark.parametrize("engine", [lambda: LocalEngine(2), lambda: DaskEngine(workers=2)], ids=["local", "dask"])
+def test_ipso_evaluates_its_swarms_through_an_engine(engine):
+    bounds = [(-1.0, 1.0)] * 3
+    serial = IPSO(n_particles=6, n_iter=4, seed=3).minimize(_sphere, bounds)
+    with engine() as eng:
+        calls = []
+
+        def mapper(f, xs):
+            calls.append(len(xs))
+            return eng.map(f, xs)
+
+        res = IPSO(n_particles=6, n_iter=4, seed=3, map_fn=mapper).minimize(_sphere, bounds)
+    assert calls == [6] * 5
+    np.testing.assert_array_equal(res.x, serial.x)
+    assert res.history == serial.history

@@ -16,13 +16,21 @@ re-runs the tasks of a worker that dies on the others, so a killed worker loses 
 
 from __future__ import annotations
 
+import logging
 import multiprocessing as mp
+import signal
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 
 from ..errors import UserInputError
 
 ENGINES = ("local", "dask")
+
+
+def _ignore_sigint() -> None:
+    """Worker start-up: Ctrl-C (SIGINT to the whole process group) is the parent's to handle;
+    it cancels the pending tasks and shuts the pool down."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 class LocalEngine:
@@ -38,7 +46,8 @@ class LocalEngine:
 
     def __enter__(self) -> "LocalEngine":
         if self.workers > 1:
-            self._pool = ProcessPoolExecutor(max_workers=self.workers, mp_context=mp.get_context("spawn"))
+            self._pool = ProcessPoolExecutor(max_workers=self.workers, mp_context=mp.get_context("spawn"),
+                                             initializer=_ignore_sigint)
         return self
 
     def __exit__(self, *exc) -> None:
@@ -89,8 +98,14 @@ class DaskEngine:
         except ImportError:
             raise UserInputError("--engine dask needs dask.distributed: pip install 'ewrehab[study]'") from None
         if self.address is None:
-            self.cluster = LocalCluster(n_workers=self.workers, threads_per_worker=1, processes=True,
-                                        host="127.0.0.1", dashboard_address=None, protocol="tcp")
+            # the worker processes start with Ctrl-C ignored (inherited): it is this process's to handle
+            old = signal.signal(signal.SIGINT, signal.SIG_IGN)
+            try:
+                self.cluster = LocalCluster(n_workers=self.workers, threads_per_worker=1, processes=True,
+                                            host="127.0.0.1", dashboard_address=None, protocol="tcp",
+                                            silence_logs=logging.ERROR)
+            finally:
+                signal.signal(signal.SIGINT, old)
             self.client = Client(self.cluster)
         else:
             try:

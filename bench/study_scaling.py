@@ -1,0 +1,133 @@
+"""Study scaling: the same fusion study of 1, 2, 4, ... subjects on the local engine (processes)
+and on dask (a LocalCluster on 127.0.0.1), side by side in one run; memory per subject and for
+the whole study; optionally the 1000-subject study on the local engine (``--thousand``).
+
+Both engines are started once and warmed up (every worker has imported the package and loaded
+its numba kernels) before the timed studies, whose wall time therefore measures the subjects
+and the engine's scheduling, not start-up; the start-up is printed separately. The memory of a
+study is the peak of the summed resident set of this process and all its children, sampled
+every 50 ms; the memory of one subject is a fresh process's peak RSS running one subject minus
+its RSS once the package is imported and warmed up on another subject.
+
+    python bench/study_scaling.py [--max 32] [--workers 2] [--thousand] [--quick]
+"""
+
+from __future__ import annotations
+
+import argparse
+import multiprocessing as mp
+import resource
+import tempfile
+import threading
+import time
+
+import psutil
+
+from common import cpu_name, load_note
+from ewrehab.experiments.engine import DaskEngine, LocalEngine
+from ewrehab.experiments.study import Study, StudyConfig, _subject_task
+from ewrehab.subject.population import population
+
+
+class PeakRSS:
+    """Peak summed RSS (bytes) of this process and its children while the block runs."""
+
+    def __enter__(self) -> "PeakRSS":
+        self.peak, self._stop = 0, threading.Event()
+        self._t = threading.Thread(target=self._run, daemon=True)
+        self._t.start()
+        return self
+
+    def _run(self) -> None:
+        me = psutil.Process()
+        while not self._stop.is_set():
+            total = 0
+            for p in [me] + me.children(recursive=True):
+                try:
+                    total += p.memory_info().rss
+                except psutil.Error:
+                    pass
+            self.peak = max(self.peak, total)
+            time.sleep(0.05)
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        self._t.join()
+
+
+def run_study(cfg: StudyConfig, engine) -> float:
+    """Wall time (s) of one study from scratch (a fresh folder) on a started engine."""
+    with tempfile.TemporaryDirectory() as d:
+        st = Study(cfg, d)
+        t0 = time.perf_counter()
+        st.prepare(engine)
+        st.run(engine)
+        dt = time.perf_counter() - t0
+        assert len(st.results()) == cfg.subjects
+    return dt
+
+
+def _one_subject_memory(args) -> tuple[int, int]:
+    """In a fresh process: RSS after a warm-up subject, and peak RSS after another (kB)."""
+    warm, task = args
+    _subject_task(*warm)
+    before = psutil.Process().memory_info().rss // 1024
+    _subject_task(*task)
+    return before, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+
+
+def subject_memory(cfg: StudyConfig) -> tuple[int, int]:
+    specs = population(2, cfg.seed + 1, cfg.profiles)
+    opts = {"quick": cfg.quick, "plant": cfg.plant}
+    a = [(cfg.experiment, {"index": s.index, "profile": s.profile, "seed": s.seed, "params": s.params.model_dump()},
+          opts) for s in specs]
+    with mp.get_context("spawn").Pool(1) as pool:
+        return pool.map(_one_subject_memory, [(a[0], a[1])])[0]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--max", type=int, default=32, help="largest study of the curve (powers of 2 up to it)")
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--thousand", action="store_true", help="also the 1000-subject study on the local engine")
+    ap.add_argument("--quick", action="store_true", help="quick sessions (smoke test of the bench)")
+    a = ap.parse_args()
+    print(f"machine: {cpu_name()}, {psutil.cpu_count()} cores, {psutil.virtual_memory().total / 2**30:.0f} GiB; "
+          f"{load_note()}")
+    sizes = [1 << k for k in range(a.max.bit_length()) if 1 << k <= a.max]
+    base = dict(experiment="fusion", seed=0, quick=a.quick)
+    warm = StudyConfig(subjects=2 * a.workers, seed=99, quick=a.quick)
+    rows, peaks, startup = {}, {}, {}
+    for name, make in (("local", lambda: LocalEngine(a.workers)), ("dask", lambda: DaskEngine(a.workers))):
+        with PeakRSS() as mem:
+            t0 = time.perf_counter()
+            with make() as eng:
+                t1 = time.perf_counter()
+                run_study(warm, eng)
+                startup[name] = (t1 - t0, time.perf_counter() - t1)
+                for n in sizes:
+                    rows[(name, n)] = run_study(StudyConfig(subjects=n, **base), eng)
+                    print(f"  {name:5s} {n:5d} subjects: {rows[(name, n)]:7.2f} s, {n / rows[(name, n)]:6.2f} subjects/s",
+                          flush=True)
+        peaks[name] = mem.peak
+    print(f"\nfusion study ({'quick' if a.quick else 'full'} sessions, 30 cycles x 3 chain runs per subject), "
+          f"{a.workers} workers; engine start-up: "
+          + ", ".join(f"{k} {v[0]:.1f} s + warm-up {v[1]:.1f} s" for k, v in startup.items()))
+    print(f"{'subjects':>9} {'local s':>9} {'dask s':>9} {'local subj/s':>13} {'dask subj/s':>12} {'dask/local':>11}")
+    for n in sizes:
+        lo, da = rows[("local", n)], rows[("dask", n)]
+        print(f"{n:9d} {lo:9.2f} {da:9.2f} {n / lo:13.2f} {n / da:12.2f} {lo / da:11.2f}")
+    print(f"peak memory of the whole study (this process + workers, {sizes[-1]} subjects the largest): "
+          + ", ".join(f"{k} {v / 2**20:.0f} MiB" for k, v in peaks.items()))
+    before, peak = subject_memory(StudyConfig(subjects=1, **base))
+    print(f"one subject in a warmed-up worker: RSS {before / 1024:.0f} MiB before, peak {peak / 1024:.0f} MiB "
+          f"(+{(peak - before) / 1024:.1f} MiB for the subject)")
+    if a.thousand:
+        with PeakRSS() as mem, LocalEngine(a.workers) as eng:
+            t = run_study(StudyConfig(subjects=1000, **base), eng)
+        print(f"1000-subject fusion study, local engine, {a.workers} workers: {t:.0f} s ({t / 60:.1f} min, "
+              f"{1000 / t:.2f} subjects/s), peak memory {mem.peak / 2**20:.0f} MiB; {load_note()}")
+
+
+if __name__ == "__main__":
+    main()

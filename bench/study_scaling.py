@@ -4,9 +4,10 @@ the whole study; optionally the 1000-subject study on the local engine (``--thou
 
 Both engines are started once and warmed up (every worker has imported the package and loaded
 its numba kernels) before the timed studies, whose wall time therefore measures the subjects
-and the engine's scheduling, not start-up; the start-up is printed separately. The memory of a
-study is the peak of the summed resident set of this process and all its children, sampled
-every 50 ms; the memory of one subject is a fresh process's peak RSS running one subject minus
+and the engine's scheduling, not start-up; the start-up is printed separately. Each size runs
+on both engines in turn, in alternating order, ``--repeats`` times, and each engine's best is
+kept, so that the load of a shared machine weighs on both alike. The memory of a study is the
+peak of the summed resident set of this process and the engine's workers, sampled every 50 ms; the memory of one subject is a fresh process's peak RSS running one subject minus
 its RSS once the package is imported and warmed up on another subject.
 
     python bench/study_scaling.py [--max 32] [--workers 2] [--thousand] [--quick]
@@ -16,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import multiprocessing as mp
+import os
 import resource
 import tempfile
 import threading
@@ -30,7 +32,11 @@ from ewrehab.subject.population import population
 
 
 class PeakRSS:
-    """Peak summed RSS (bytes) of this process and its children while the block runs."""
+    """Peak summed RSS (bytes) of this process and the processes ``pids()`` names while the block
+    runs, sampled every 50 ms."""
+
+    def __init__(self, pids=lambda: ()) -> None:
+        self.pids = pids
 
     def __enter__(self) -> "PeakRSS":
         self.peak, self._stop = 0, threading.Event()
@@ -39,12 +45,11 @@ class PeakRSS:
         return self
 
     def _run(self) -> None:
-        me = psutil.Process()
         while not self._stop.is_set():
             total = 0
-            for p in [me] + me.children(recursive=True):
+            for pid in {os.getpid(), *self.pids()}:
                 try:
-                    total += p.memory_info().rss
+                    total += psutil.Process(pid).memory_info().rss
                 except psutil.Error:
                     pass
             self.peak = max(self.peak, total)
@@ -53,6 +58,13 @@ class PeakRSS:
     def __exit__(self, *exc) -> None:
         self._stop.set()
         self._t.join()
+
+
+def worker_pids(eng) -> list[int]:
+    """The engine's worker processes."""
+    if isinstance(eng, DaskEngine):
+        return list(eng.client.run(os.getpid).values())
+    return [p.pid for p in (eng._pool._processes or {}).values()] if eng._pool is not None else []
 
 
 def run_study(cfg: StudyConfig, engine) -> float:
@@ -91,42 +103,53 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--thousand", action="store_true", help="also the 1000-subject study on the local engine")
     ap.add_argument("--quick", action="store_true", help="quick sessions (smoke test of the bench)")
+    ap.add_argument("--repeats", type=int, default=2, help="runs per size and engine (best kept)")
     a = ap.parse_args()
     print(f"machine: {cpu_name()}, {psutil.cpu_count()} cores, {psutil.virtual_memory().total / 2**30:.0f} GiB; "
           f"{load_note()}")
     sizes = [1 << k for k in range(a.max.bit_length()) if 1 << k <= a.max]
     base = dict(experiment="fusion", seed=0, quick=a.quick)
     warm = StudyConfig(subjects=2 * a.workers, seed=99, quick=a.quick)
-    rows, peaks, startup = {}, {}, {}
-    for name, make in (("local", lambda: LocalEngine(a.workers)), ("dask", lambda: DaskEngine(a.workers))):
-        with PeakRSS() as mem:
-            t0 = time.perf_counter()
-            with make() as eng:
-                t1 = time.perf_counter()
-                run_study(warm, eng)
-                startup[name] = (t1 - t0, time.perf_counter() - t1)
-                for n in sizes:
-                    rows[(name, n)] = run_study(StudyConfig(subjects=n, **base), eng)
-                    print(f"  {name:5s} {n:5d} subjects: {rows[(name, n)]:7.2f} s, {n / rows[(name, n)]:6.2f} subjects/s",
-                          flush=True)
-        peaks[name] = mem.peak
+    rows, peaks, startup, engines = {}, {}, {}, {}
+    with LocalEngine(a.workers) as loc, DaskEngine(a.workers) as dsk:  # both warm: load shifts hit both alike
+        for name, eng in (("local", loc), ("dask", dsk)):
+            t1 = time.perf_counter()
+            run_study(warm, eng)
+            startup[name] = time.perf_counter() - t1
+            engines[name] = (eng, worker_pids(eng))
+        for n in sizes:
+            for rep in range(a.repeats):  # alternate the order; keep each engine's best
+                for name in (("local", "dask") if rep % 2 == 0 else ("dask", "local")):
+                    eng, pids = engines[name]
+                    with PeakRSS(lambda: pids) as mem:
+                        t = run_study(StudyConfig(subjects=n, **base), eng)
+                    rows[(name, n)] = min(rows.get((name, n), float("inf")), t)
+                    peaks[name] = max(peaks.get(name, 0), mem.peak)
+            print(f"  {n:5d} subjects: local {rows[('local', n)]:7.2f} s, dask {rows[('dask', n)]:7.2f} s; {load_note()}",
+                  flush=True)
     print(f"\nfusion study ({'quick' if a.quick else 'full'} sessions, 30 cycles x 3 chain runs per subject), "
-          f"{a.workers} workers; engine start-up: "
-          + ", ".join(f"{k} {v[0]:.1f} s + warm-up {v[1]:.1f} s" for k, v in startup.items()))
+          f"{a.workers} workers, best of {a.repeats}; first study on a new engine (imports, numba cache): "
+          + ", ".join(f"{k} {v:.1f} s" for k, v in startup.items()))
     print(f"{'subjects':>9} {'local s':>9} {'dask s':>9} {'local subj/s':>13} {'dask subj/s':>12} {'dask/local':>11}")
     for n in sizes:
         lo, da = rows[("local", n)], rows[("dask", n)]
         print(f"{n:9d} {lo:9.2f} {da:9.2f} {n / lo:13.2f} {n / da:12.2f} {lo / da:11.2f}")
-    print(f"peak memory of the whole study (this process + workers, {sizes[-1]} subjects the largest): "
+    print(f"peak memory of a study (this process + the engine's workers, up to {sizes[-1]} subjects): "
           + ", ".join(f"{k} {v / 2**20:.0f} MiB" for k, v in peaks.items()))
     before, peak = subject_memory(StudyConfig(subjects=1, **base))
     print(f"one subject in a warmed-up worker: RSS {before / 1024:.0f} MiB before, peak {peak / 1024:.0f} MiB "
           f"(+{(peak - before) / 1024:.1f} MiB for the subject)")
     if a.thousand:
-        with PeakRSS() as mem, LocalEngine(a.workers) as eng:
-            t = run_study(StudyConfig(subjects=1000, **base), eng)
+        with LocalEngine(a.workers) as eng:
+            t0 = time.perf_counter()
+            run_study(StudyConfig(subjects=2 * a.workers, seed=98, quick=a.quick), eng)  # start the workers
+            start = time.perf_counter() - t0
+            pids = worker_pids(eng)
+            with PeakRSS(lambda: pids) as mem:
+                t = run_study(StudyConfig(subjects=1000, **base), eng)
         print(f"1000-subject fusion study, local engine, {a.workers} workers: {t:.0f} s ({t / 60:.1f} min, "
-              f"{1000 / t:.2f} subjects/s), peak memory {mem.peak / 2**20:.0f} MiB; {load_note()}")
+              f"{1000 / t:.2f} subjects/s; the workers' start {start:.0f} s before it), peak memory "
+              f"{mem.peak / 2**20:.0f} MiB; {load_note()}")
 
 
 if __name__ == "__main__":

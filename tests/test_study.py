@@ -1,6 +1,7 @@
 """Studies over populations: local and dask give the same results, a killed dask worker loses no
 finished subject, a study resumes from what is written, the --json shape, bootstrap CIs, and
 the IPSO tuner's swarms through an engine. Tiny quick fusion studies (a few seconds each)."""
+import importlib.util
 import json
 import os
 import signal
@@ -63,6 +64,8 @@ def test_killed_dask_worker_loses_no_finished_subject(local_results, tmp_path):
         st.prepare(eng)
         st.run(eng, kill_one_worker)
         assert killed and killed[0] not in eng.client.run(os.getpid).values()  # it did die
+        info = eng.client.scheduler_info()
+        assert all(a.startswith("tcp://127.0.0.1:") for a in [info["address"], *info["workers"]])
     got = st.results()
     assert got == local_results  # the killed worker's subject ran again elsewhere
     for k, data in written.items():  # and nothing finished was rewritten or lost
@@ -118,6 +121,12 @@ def test_cli_bad_input_is_one_line_and_exit_2(tmp_path, args, needle):
     assert r.exit_code == 2, r.output
     assert needle in r.stderr and "Traceback" not in r.output
     assert len(r.stderr.strip().splitlines()) == 1
+
+
+@pytest.mark.skipif(importlib.util.find_spec("ewrehab.plant.twin") is not None, reason="this build has the twin")
+def test_plant_twin_without_the_twin_is_a_user_error(tmp_path):
+    r = runner.invoke(app, ["study", "--quick", "--experiment", "tracking", "--plant", "twin", "--out", str(tmp_path)])
+    assert r.exit_code == 2 and "no compiled plant twin" in r.stderr, r.output
 
 
 def test_unreachable_scheduler_is_a_user_error():

@@ -9,7 +9,7 @@ the same results (each task is a plain function of its arguments), through two c
 
 :class:`LocalEngine` is a ``concurrent.futures.ProcessPoolExecutor`` of spawned processes.
 :class:`DaskEngine` starts a ``distributed.LocalCluster`` of worker processes bound to
-127.0.0.1 (no dashboard), or connects to an existing scheduler at ``address`` (a lab's cluster,
+127.0.0.1 (its HTTP server too, on a free port), or connects to an existing scheduler at ``address`` (a lab's cluster,
 or one deployed in a cloud through dask's deployment packages; see docs/study.md). Dask
 re-runs the tasks of a worker that dies on the others, so a killed worker loses no task.
 """
@@ -102,7 +102,7 @@ class DaskEngine:
             old = signal.signal(signal.SIGINT, signal.SIG_IGN)
             try:
                 self.cluster = LocalCluster(n_workers=self.workers, threads_per_worker=1, processes=True,
-                                            host="127.0.0.1", dashboard_address=None, protocol="tcp",
+                                            host="127.0.0.1", dashboard_address="127.0.0.1:0", protocol="tcp",
                                             silence_logs=logging.ERROR)
             finally:
                 signal.signal(signal.SIGINT, old)

@@ -99,19 +99,26 @@ def controllers_from_gains(gains: dict[str, list[float]], seed: int, plant: str 
             for n, v in gains.items()}
 
 
+_FUSION_METRICS = ("lead_time_ms", "start_lead_ms", "end_lead_ms", "start_force_n", "end_force_n", "duration_s",
+                   "false_onsets", "cycles")
+
+
 def _fusion_rows(params: SubjectParams, seed: int, quick: bool) -> list[dict]:
-    from .fusion import FusionExperimentConfig, run_fusion_experiment
+    """The fused detector (K = 0.4) and the force-only one, on the evaluated cycles. The force-only
+    detector's segments come from the experiment's own force-only run (a chain run at K = 1
+    would repeat it): its indicators against itself (lead 0 by definition) on the measured force."""
+    from .fusion import FusionExperimentConfig, GainRun, run_fusion_experiment
+    from .metrics import evaluate_fusion
     from ..fusion.chain import ChainConfig
 
-    cfg = FusionExperimentConfig(seed=seed, cycles=14 if quick else 30, gains=(FUSED_GAIN, 1.0), naive_gain=None,
+    cfg = FusionExperimentConfig(seed=seed, cycles=14 if quick else 30, gains=(FUSED_GAIN,), naive_gain=None,
                                  chain=ChainConfig(min_duration_ms=20.0), subject=params)
-    rows = []
-    for r in run_fusion_experiment(cfg).table1():
-        name = "force only" if r["gain"] == 1.0 else f"fused K={r['gain']:g}"
-        rows.append({"controller": name, "joint": "elbow"} | {k: r[k] for k in (
-            "lead_time_ms", "start_lead_ms", "end_lead_ms", "start_force_n", "end_force_n", "duration_s",
-            "false_onsets", "cycles")})
-    return rows
+    res = run_fusion_experiment(cfg)
+    rec = res.recording
+    force_only = evaluate_fusion(rec.t, rec.measured_elbow_force(), res.force_only_segments, res.force_only_segments)
+    runs = [("fused K=" + f"{FUSED_GAIN:g}", res.runs[0].row()),
+            ("force only", GainRun(1.0, 0.0, None, res.force_only_segments, force_only).row())]
+    return [{"controller": name, "joint": "elbow"} | {k: row[k] for k in _FUSION_METRICS} for name, row in runs]
 
 
 def _tracking_rows(params: SubjectParams, seed: int, quick: bool, options: dict) -> list[dict]:

@@ -167,3 +167,24 @@ def test_ipso_evaluates_its_swarms_through_an_engine(engine):
     assert calls == [6] * 5
     np.testing.assert_array_equal(res.x, serial.x)
     assert res.history == serial.history
+
+
+def test_tracking_and_compliance_studies_share_one_tuning(tmp_path):
+    """Closed-loop studies: the controllers tuned once (smallest budget), the relaxed subject's
+    tremor acting on the robot in tracking, lambda per controller and joint in compliance."""
+    cfg = StudyConfig(experiment="tracking", subjects=1, seed=1, profiles=("tremor",), quick=True, tuning="quick")
+    track = _run(cfg, tmp_path / "t", LocalEngine(1))
+    tuned = json.loads((tmp_path / "t" / "tuning.json").read_text())
+    assert set(tuned["gains"]) == {"PD", "AF-PID", "DE-SMC", "DE-SMC-BL"}
+    rows = track[0]["rows"]
+    assert {(r["controller"], r["joint"]) for r in rows} == {(c, j) for c in tuned["gains"]
+                                                            for j in ("elbow", "wrist", "radioulnar")}
+    assert all(np.isfinite(r["mean_abs_error_deg"]) and r["muscle_torque_rms_nm"] > 0.0 for r in rows)
+    (tmp_path / "c").mkdir()
+    (tmp_path / "c" / "tuning.json").write_text(json.dumps(tuned))  # same seed and budget: reused, not re-tuned
+    comp = _run(cfg.model_copy(update={"experiment": "compliance", "profiles": ("stroke",)}), tmp_path / "c",
+                LocalEngine(1))
+    assert json.loads((tmp_path / "c" / "tuning.json").read_text()) == tuned
+    lam = {(r["controller"], r["joint"]): r["lambda"] for r in comp[0]["rows"]}
+    assert set(lam) == {(c, j) for c in tuned["gains"] for j in ("elbow", "radioulnar")}
+    assert all(np.isfinite(v) and v > 0 for v in lam.values())

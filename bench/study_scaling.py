@@ -60,6 +60,15 @@ class PeakRSS:
         self._t.join()
 
 
+def cpu_seconds(pids: list[int]) -> float:
+    """User + system CPU time (s) of the processes ``pids`` so far."""
+    total = 0.0
+    for pid in pids:
+        t = psutil.Process(pid).cpu_times()
+        total += t.user + t.system
+    return total
+
+
 def worker_pids(eng) -> list[int]:
     """The engine's worker processes."""
     if isinstance(eng, DaskEngine):
@@ -97,18 +106,8 @@ def subject_memory(cfg: StudyConfig) -> tuple[int, int]:
         return pool.map(_one_subject_memory, [(a[0], a[1])])[0]
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--max", type=int, default=32, help="largest study of the curve (powers of 2 up to it)")
-    ap.add_argument("--workers", type=int, default=2)
-    ap.add_argument("--thousand", action="store_true", help="also the 1000-subject study on the local engine")
-    ap.add_argument("--quick", action="store_true", help="quick sessions (smoke test of the bench)")
-    ap.add_argument("--repeats", type=int, default=2, help="runs per size and engine (best kept)")
-    a = ap.parse_args()
-    print(f"machine: {cpu_name()}, {psutil.cpu_count()} cores, {psutil.virtual_memory().total / 2**30:.0f} GiB; "
-          f"{load_note()}")
-    sizes = [1 << k for k in range(a.max.bit_length()) if 1 << k <= a.max]
-    base = dict(experiment="fusion", seed=0, quick=a.quick)
+def curve(a, sizes: list[int], base: dict) -> None:
+    """The scaling curve, local against dask, and the memory figures."""
     warm = StudyConfig(subjects=2 * a.workers, seed=99, quick=a.quick)
     rows, peaks, startup, engines = {}, {}, {}, {}
     with LocalEngine(a.workers) as loc, DaskEngine(a.workers) as dsk:  # both warm: load shifts hit both alike
@@ -127,7 +126,7 @@ def main() -> None:
                     peaks[name] = max(peaks.get(name, 0), mem.peak)
             print(f"  {n:5d} subjects: local {rows[('local', n)]:7.2f} s, dask {rows[('dask', n)]:7.2f} s; {load_note()}",
                   flush=True)
-    print(f"\nfusion study ({'quick' if a.quick else 'full'} sessions, 30 cycles x 3 chain runs per subject), "
+    print(f"\nfusion study ({14 if a.quick else 30} cycles, the chain run twice per subject), "
           f"{a.workers} workers, best of {a.repeats}; first study on a new engine (imports, numba cache): "
           + ", ".join(f"{k} {v:.1f} s" for k, v in startup.items()))
     print(f"{'subjects':>9} {'local s':>9} {'dask s':>9} {'local subj/s':>13} {'dask subj/s':>12} {'dask/local':>11}")
@@ -139,17 +138,37 @@ def main() -> None:
     before, peak = subject_memory(StudyConfig(subjects=1, **base))
     print(f"one subject in a warmed-up worker: RSS {before / 1024:.0f} MiB before, peak {peak / 1024:.0f} MiB "
           f"(+{(peak - before) / 1024:.1f} MiB for the subject)")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--max", type=int, default=32, help="largest study of the curve (powers of 2 up to it; 0: none)")
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--thousand", action="store_true", help="also the 1000-subject study on the local engine")
+    ap.add_argument("--quick", action="store_true", help="quick sessions (smoke test of the bench)")
+    ap.add_argument("--repeats", type=int, default=2, help="runs per size and engine (best kept)")
+    a = ap.parse_args()
+    print(f"machine: {cpu_name()}, {psutil.cpu_count()} cores, {psutil.virtual_memory().total / 2**30:.0f} GiB; "
+          f"{load_note()}")
+    sizes = [1 << k for k in range(a.max.bit_length()) if 1 << k <= a.max]
+    base = dict(experiment="fusion", seed=0, quick=a.quick)
+    if sizes:
+        curve(a, sizes, base)
     if a.thousand:
         with LocalEngine(a.workers) as eng:
             t0 = time.perf_counter()
             run_study(StudyConfig(subjects=2 * a.workers, seed=98, quick=a.quick), eng)  # start the workers
             start = time.perf_counter() - t0
             pids = worker_pids(eng)
+            cpu0 = cpu_seconds(pids)
             with PeakRSS(lambda: pids) as mem:
                 t = run_study(StudyConfig(subjects=1000, **base), eng)
+            cpu = cpu_seconds(pids) - cpu0
         print(f"1000-subject fusion study, local engine, {a.workers} workers: {t:.0f} s ({t / 60:.1f} min, "
               f"{1000 / t:.2f} subjects/s; the workers' start {start:.0f} s before it), peak memory "
               f"{mem.peak / 2**20:.0f} MiB; {load_note()}")
+        print(f"  the workers' CPU time: {cpu:.0f} s, {cpu / 1000:.3f} s per subject; on {a.workers} otherwise idle "
+              f"cores that would be {cpu / a.workers:.0f} s of wall time")
 
 
 if __name__ == "__main__":

@@ -41,7 +41,10 @@ def local_results(tmp_path_factory):
 
 
 def test_local_and_dask_give_identical_results(local_results, tmp_path):
-    got = _run(_cfg(4), tmp_path, DaskEngine(workers=2))
+    # an existing scheduler reached by address (as a lab's cluster would be), 2 workers on 127.0.0.1
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, host="127.0.0.1",
+                                  dashboard_address="127.0.0.1:0") as cluster:
+        got = _run(_cfg(4), tmp_path, make_engine("dask", address=cluster.scheduler_address))
     assert got == local_results
     assert [r["index"] for r in got] == [0, 1, 2, 3]
     assert [r["profile"] for r in got] == ["healthy", "stroke", "tremor", "healthy"]

@@ -49,7 +49,7 @@ P_MAINS_HZ, P_MODE, P_ALPHA0, P_ALPHA1, P_BETA, P_GAMMA0, P_GAMMA_AMP, P_REF_TOR
 P_SENSOR_SIGMA, P_SENSOR_RES = 16, 17
 P_BIAS, P_WEIGHT = 18, 21  # sensor bias (3, N, sensor frame), handle weight m_h g (3, N, in {O})
 P_SP_MU, P_TREM_A, P_TREM_HZ = 24, 25, 26  # stretch-reflex velocity sensitivity (s); tremor excitation, Hz
-P_Q_REST = 27  # rest pose (3, rad): the stretch reflex's angles count from it
+P_Q_REST = 27  # start pose (3, rad): the stretch reflex's angles count from it
 N_PAR = 30
 MP_TMAX, MP_EXPO, MP_JOINT, MP_SIGN, MP_SP_GAIN, MP_SP_LAMBDA = range(6)  # per muscle (rows of MUSCLES)
 N_MP = 6
@@ -115,7 +115,7 @@ class SubjectParams(ValidatedModel):
     # Impairments (docs/virtual_subject.md, "Impairments"); the defaults are a healthy subject and
     # are never drawn by ``draw`` (ewrehab.subject.population draws impaired ones).
     spastic_gain_per_rad: Vec3 = Field((0.0, 0.0, 0.0), description="stretch-reflex excitation per rad beyond the threshold")
-    spastic_threshold_rad: Vec3 = Field((0.0, 0.0, 0.0), description="TSRT: stretch past the rest pose where the reflex starts at rest, rad")
+    spastic_threshold_rad: Vec3 = Field((0.0, 0.0, 0.0), description="TSRT lambda: stretch past the start pose where the reflex starts when still, rad")
     spastic_velocity_s: float = Field(0.0, ge=0.0, le=1.0, description="TSRT velocity sensitivity mu, s")
     tremor_excitation: float = Field(0.0, ge=0.0, le=0.5, description="peak tremor excitation of each muscle, 0..1")
     tremor_hz: float = Field(5.0, gt=0.0, le=20.0)
@@ -302,7 +302,7 @@ def involuntary_excitation(par, mp, st, j, tremor):
     """Excitation (0..) of muscle ``j`` that the subject does not intend, from the joint state of
     the previous sample (``st[S_Q0]`` rad, ``st[S_QD]`` rad/s): the stretch reflex of the tonic
     stretch reflex threshold model (Feldman; Levin & Feldman 1994), gain * [x - lambda + mu v]+
-    with x, v the muscle's stretch angle past the rest pose and its stretch velocity, and the
+    with x, v the muscle's stretch angle past the start pose and its stretch velocity, and the
     tremor ``tremor`` = A sin(2 pi f t) on the muscles that pull their joint in its sign."""
     k = int(mp[j, MP_JOINT])
     s = mp[j, MP_SIGN]

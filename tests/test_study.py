@@ -134,7 +134,7 @@ def test_plant_twin_without_the_twin_is_a_user_error(tmp_path):
 
 def test_unreachable_scheduler_is_a_user_error():
     with pytest.raises(UserInputError, match="cannot reach a dask scheduler"):
-        with make_engine("dask", address="tcp://127.0.0.1:9"):
+        with DaskEngine(address="tcp://127.0.0.1:9", connect_timeout_s=1.0):
             pass
 
 

@@ -81,14 +81,14 @@ class LocalEngine:
 
 class DaskEngine:
     """dask.distributed: a LocalCluster of ``workers`` single-threaded processes on 127.0.0.1, or
-    the scheduler at ``address`` (``tcp://host:8786``) when given."""
+    the scheduler at ``address`` (``tcp://host:8786``) when given, reached within ``connect_timeout_s``."""
 
     name = "dask"
 
-    def __init__(self, workers: int = 2, address: str | None = None) -> None:
+    def __init__(self, workers: int = 2, address: str | None = None, connect_timeout_s: float = 10.0) -> None:
         if workers < 1:
             raise UserInputError(f"--workers must be at least 1, got {workers}")
-        self.workers, self.address = int(workers), address
+        self.workers, self.address, self.connect_timeout_s = int(workers), address, float(connect_timeout_s)
         self.cluster = None
         self.client = None
 
@@ -109,7 +109,7 @@ class DaskEngine:
             self.client = Client(self.cluster)
         else:
             try:
-                self.client = Client(self.address, timeout="10s")
+                self.client = Client(self.address, timeout=f"{self.connect_timeout_s}s")
             except (OSError, TimeoutError, ValueError) as e:
                 raise UserInputError(f"--address {self.address}: cannot reach a dask scheduler ({e})") from None
         return self

@@ -245,6 +245,16 @@ class Study:
         cfg = self.config
         if cfg.plant != "mujoco":
             plant_class(cfg.plant)  # fail before any work
+        manifest = self.out / "study.json"
+        if manifest.is_file():  # refuse another study's folder before any tuning
+            try:
+                old = json.loads(manifest.read_text(encoding="utf-8"))["config"]
+            except (OSError, ValueError, KeyError, TypeError):
+                old = None
+            mine = cfg.model_dump(mode="json")
+            if old is not None and {k: v for k, v in old.items() if k != "subjects"} != {
+                    k: v for k, v in mine.items() if k != "subjects"}:
+                raise UserInputError(f"{self.out} holds the results of another study (study.json); choose another --out")
         (self.out / "subjects").mkdir(parents=True, exist_ok=True)
         options: dict = {"quick": cfg.quick, "plant": cfg.plant}
         if cfg.experiment != "fusion":
@@ -258,7 +268,7 @@ class Study:
         self.options = options
         self.key = cfg.key(options)
         self.done = _load_done(self.out, self.specs, self.key)
-        write_json(self.out / "study.json", {"config": cfg.model_dump(), "key": self.key})
+        write_json(manifest, {"config": cfg.model_dump(mode="json"), "key": self.key})
 
     @property
     def pending(self) -> list[SubjectSpec]:

@@ -49,6 +49,8 @@ def study(
                 err.print(f"{cfg.experiment} study of {cfg.subjects} subjects on {eng.name}", highlight=False)
             st.prepare(eng, progress=None if as_json else (lambda m: err.print(m, markup=False, highlight=False)))
             n_done = len(st.done)
+            if n_done and not as_json:
+                err.print(f"resuming: {n_done} of {cfg.subjects} subjects already done in {out_dir}", highlight=False)
             with Progress(TextColumn("subjects"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
                           console=err, disable=not show) as bar:
                 task = bar.add_task("subjects", total=cfg.subjects, completed=n_done)

@@ -463,3 +463,4 @@ _register_sessions(app, user_errors)
 from .cli_console import register as _register_console  # noqa: E402
 
 _register_console(app, user_errors)
+from . import cli_study  # noqa: E402,F401  (registers `ewrehab study`)

@@ -248,3 +248,33 @@ def test_a_progressive_range_grows_by_its_step_each_repetition(tmp_path):
     np.testing.assert_allclose(highs[:3], [-57.5, -52.5, -47.5], atol=0.2)  # 10, 20, 30 deg wide
     np.testing.assert_allclose(lows[:3], [-67.5, -72.5, -77.5], atol=0.2)
     assert max(highs) == pytest.approx(-45.0, abs=0.2) and min(lows) == pytest.approx(-80.0, abs=0.2)  # then the whole range
+
+
+def test_calibrate_first_waits_in_ready_until_the_operator_starts_training(tmp_path):
+    """"Calibrate, then wait": the session calibrates (tare, sEMG baseline, force model) and holds
+    in READY; "train" is refused before that and after it, and starts training when ready."""
+    with _client(tmp_path) as c:
+        c.post("/api/patients", json={"id": "P-7"})
+        r = c.post("/api/session", json={"mode": "active", "calibrate_first": "yes", **FAST})
+        assert r.status_code == 400 and r.json()["message"] == text("error.bad_flag", name="calibrate_first",
+                                                                    value="yes")
+        r = c.post("/api/session", json={"mode": "active", "calibrate_first": True, **FAST})
+        assert r.status_code == 200, r.text
+        sid = r.json()["session_id"]
+        st = c.get("/api/status").json()["state"]
+        if st in ("idle", "calibrating"):
+            r = c.post("/api/session/train")
+            assert r.status_code == 409 and r.json()["message"] == text("refused.train", state=st)
+        assert _state_soon(c, "ready", 60.0), c.get("/api/status").json()
+        time.sleep(0.5)  # it waits: half a second later it is still ready
+        assert c.get("/api/status").json()["state"] == "ready"
+        assert c.post("/api/session/train").json()["message"] == text("ok.train")
+        assert _state_soon(c, "training", 5.0) or c.get("/api/status").json()["ended"]
+        st = _wait_ended(c)
+        assert st["summary"]["state"] == "stopped", st
+        r = c.post("/api/session/train")
+        assert r.status_code == 409
+    ev = [(e["kind"], e["detail"]) for e in read_session(tmp_path / "data" / "sessions" / sid).events]
+    states = [d.split(":")[0] for k, d in ev if k == "state"]
+    assert states[:3] == ["idle -> calibrating", "calibrating -> ready", "ready -> training"]
+    assert ("console", "console train button") in ev

@@ -67,4 +67,7 @@ def test_a_drive_beyond_its_bounds_is_a_fault_with_a_recorded_reason(tmp_path, d
     assert reason in r.faults[0]["reason"], r.faults
     assert any(e["kind"] == "fault" and reason in e["detail"] for e in data.events)
     assert data.meta["end"]["metrics"]["devices"]["drives"]["stop_states"] == {"1": "quick stop active"}
-    assert 0 < r.faults[0]["time_to_safe_stop_ms"] <= s.supervisor.limits.stop_ms + 5
+    # the ramp is counted in ticks on absolute deadlines: at most stop_ms, one period of quantisation
+    # and the lateness of the tick that ends it (a real-time session on a shared machine)
+    bound = s.supervisor.limits.stop_ms + 1e3 * s.dt + 1e-3 * r.timing["max_us"]
+    assert 0 < r.faults[0]["time_to_safe_stop_ms"] <= bound

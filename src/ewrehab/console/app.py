@@ -217,6 +217,9 @@ class Console:
         if known[pid].archived:
             raise ConsoleError(400, text("error.patient_archived", patient=pid))
         body = dict(body)
+        wait = body.pop("calibrate_first", False)  # calibrate now, train on the operator's "train"
+        if not isinstance(wait, bool):
+            raise ConsoleError(400, text("error.bad_flag", name="calibrate_first", value=wait))
         prog = (_number("progressive_start_deg", body.pop("progressive_start_deg", 0.0), *PROGRESSIVE_DEG),
                 _number("progressive_step_deg", body.pop("progressive_step_deg", 0.0), *PROGRESSIVE_DEG))
         cfg, reps = session_config(self.settings.config, body)
@@ -228,7 +231,8 @@ class Console:
             sid = new_session_id(datetime.now(timezone.utc))
             try:
                 worker = SessionWorker(cfg, session_folder(self.root, sid), self.index.path, sid,
-                                       orphan_stop_s=self.settings.orphan_stop_s, progressive_deg=prog)
+                                       orphan_stop_s=self.settings.orphan_stop_s, progressive_deg=prog,
+                                       wait_in_ready=wait)
             except RuntimeError as e:
                 raise ConsoleError(400, text("error.start_failed", reason=str(e))) from None
             if self.worker is not None:
@@ -237,7 +241,8 @@ class Console:
         return sid
 
     def command(self, cmd: str, reason: str) -> dict:
-        """Pause, resume, stop or e-stop the running session; a refusal is a ConsoleError (409)."""
+        """Pause, resume, stop, e-stop or train (start training after a calibration that waits in
+        READY) the running session; a refusal is a ConsoleError (409)."""
         w = self.worker
         if w is None:
             raise ConsoleError(409, text("refused.none"))
@@ -516,7 +521,7 @@ def create_app(settings: ConsoleSettings) -> FastAPI:
 
     @app.post("/api/session/{cmd}")
     async def api_command(cmd: str):
-        if cmd not in ("pause", "resume", "stop", "estop"):
+        if cmd not in ("pause", "resume", "stop", "estop", "train"):
             raise ConsoleError(404, text("refused.unknown", command=cmd))
         reason = {"estop": "console e-stop button", "stop": "console stop button"}.get(cmd, f"console {cmd} button")
         return await run_in_threadpool(console.command, cmd, reason)

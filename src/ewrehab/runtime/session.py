@@ -153,8 +153,11 @@ class Session:
     estop_key_reason = "e-stop key"  # what the snapshot's e-stop slot is called in the fault's reason
 
     def __init__(self, cfg: RunConfig, folder: Path, *, faults: Sequence[SimFault] = (),
-                 snapshot: Snapshot | None = None, meta: dict | None = None, hold_after_stop_s: float = 0.1) -> None:
+                 snapshot: Snapshot | None = None, meta: dict | None = None, hold_after_stop_s: float = 0.1,
+                 wait_in_ready: bool = False) -> None:
         self.cfg = cfg
+        self.wait_in_ready = wait_in_ready  # after calibration, hold in READY until request_training
+        self._train_request = ""
         s = cfg.session
         self.dt = 1.0 / s.rate_hz
         self.j = cfg.joint_index
@@ -265,6 +268,10 @@ class Session:
 
     # -- requests (any thread, signal handlers) -----------------------------------------------
 
+    def request_training(self, reason: str) -> None:
+        """Start training from READY (a session built with ``wait_in_ready``) on the next tick."""
+        self._train_request = reason
+
     def request_stop(self, reason: str) -> None:
         """End the session through a safe stop (not a fault)."""
         self._stop_request = self._stop_request or reason
@@ -329,8 +336,12 @@ class Session:
             self._phase = "done"
             self.sm.to(State.READY, t, "calibrated: " + (", ".join(
                 f"{k} R2 {m.r2_:.2f}" for k, m in self.force_models.items()) or "no sEMG force model"))
-            self.sm.to(State.TRAINING, t, f"{self.cfg.session.mode} training of the {self.cfg.session.joint}")
-            self._k_state = -1  # the tick's increment makes the first training tick 0
+            if not self.wait_in_ready:
+                self._start_training(t, f"{self.cfg.session.mode} training of the {self.cfg.session.joint}")
+
+    def _start_training(self, t: float, reason: str) -> None:
+        self.sm.to(State.TRAINING, t, reason)
+        self._k_state = -1  # the tick's increment makes the first training tick 0
 
     def _background(self, fn) -> None:
         """Run ``fn`` off the tick path: a worker thread (SCHED_FIFO below the loop) in real time;
@@ -433,6 +444,8 @@ class Session:
                 self._calibrate_tick(t, raw if use_emg else np.zeros_like(raw), f.x, d.q)
             elif state is State.PAUSED:
                 self._pause_check(t, d.q)
+            elif state is State.READY and self._train_request:
+                self._start_training(t, self._train_request)
             tau = self.controller.update(self._js, self._hold, self.dt)
         self._k_state += 1
         lp = self.loop

@@ -3,7 +3,8 @@
 :class:`SessionWorker` (in the caller's process, e.g. the operator console's web server) spawns
 one process that builds a :class:`WorkerSession`, lists it in the session index, runs it to its
 end and closes the index entry, so the 1 kHz loop never shares an interpreter lock with the
-caller. Commands (pause, resume, stop, e-stop, hold) go over a ``multiprocessing`` pipe and are
+caller. Commands (pause, resume, stop, e-stop, hold, and train for a session started with
+``wait_in_ready``, which holds in READY after its calibration) go over a ``multiprocessing`` pipe and are
 checked against the session's own state machine in the worker, each answered
 ``(ok, message key, details)``; live data comes back through the snapshot in shared memory,
 published every 10 ticks (:mod:`.snapshot`).
@@ -40,7 +41,7 @@ from .state import State
 ENV0 = IDX["emg_env_biceps_v"]
 #: Worker -> caller messages: ("started", None), ("failed", message), ("reply", id, ok, key, details),
 #: ("ended", summary). Caller -> worker: (id, command, reason).
-COMMANDS = ("pause", "resume", "stop", "estop", "hold", "status")
+COMMANDS = ("pause", "resume", "stop", "estop", "hold", "train", "status")
 CONFIRM_S = 0.5  # how long a pause or resume waits for the loop to take it
 
 
@@ -134,6 +135,12 @@ class _Commands:
         if cmd == "stop":
             s.request_stop(reason)
             return True, "ok.stop", {}
+        if cmd == "train":  # a session started to calibrate only waits in READY for this
+            if state is not State.READY or not s.wait_in_ready:
+                return False, "refused.train", {"state": name}
+            s.writer.event(s.clock.now(), "console", reason)
+            s.request_training(reason)
+            return True, "ok.train", {}
         if cmd == "hold":
             if state is State.TRAINING:
                 return (True, "ok.pause", {}) if self._toggle_pause(State.PAUSED, reason) else (
@@ -187,7 +194,8 @@ def _summary(result) -> dict:
 
 
 def worker_main(conn, shm_name: str, cfg_data: dict, folder: str, index_file: str, session_id: str,
-                started_at: float, orphan_stop_s: float, progressive_deg: tuple[float, float] = (0.0, 0.0)) -> None:
+                started_at: float, orphan_stop_s: float, progressive_deg: tuple[float, float] = (0.0, 0.0),
+                wait_in_ready: bool = False) -> None:
     """The worker process: build, index, run and close one session; answer commands meanwhile."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C in the terminal is the caller's to handle
     shm = shared_memory.SharedMemory(name=shm_name)
@@ -195,6 +203,7 @@ def worker_main(conn, shm_name: str, cfg_data: dict, folder: str, index_file: st
     try:
         cfg = RunConfig(**cfg_data)
         session = WorkerSession(cfg, Path(folder), snapshot=snap, progressive_deg=progressive_deg,
+                                wait_in_ready=wait_in_ready,
                                 meta={"session_id": session_id, "patient_id": cfg.session.patient_id,
                                       "progressive_range_deg": list(progressive_deg)})
         index = SessionIndex(Path(index_file))
@@ -237,7 +246,7 @@ class SessionWorker:
 
     def __init__(self, cfg: RunConfig, folder: Path, index_file: Path, session_id: str, *,
                  orphan_stop_s: float = 30.0, start_timeout_s: float = 120.0,
-                 progressive_deg: tuple[float, float] = (0.0, 0.0)) -> None:
+                 progressive_deg: tuple[float, float] = (0.0, 0.0), wait_in_ready: bool = False) -> None:
         self.cfg, self.folder, self.session_id = cfg, Path(folder), session_id
         self.shm = shared_memory.SharedMemory(create=True, size=NBYTES)
         self.snapshot = Snapshot(self.shm.buf)
@@ -251,7 +260,7 @@ class SessionWorker:
         self.process = mp.get_context("spawn").Process(
             target=worker_main, name=f"ewrehab-session-{session_id}", daemon=False,
             args=(child, self.shm.name, cfg.model_dump(mode="json"), str(folder), str(index_file), session_id,
-                  time.time(), orphan_stop_s, tuple(progressive_deg)))
+                  time.time(), orphan_stop_s, tuple(progressive_deg), wait_in_ready))
         self.process.start()
         child.close()
         first = self._conn.poll(start_timeout_s) and self._recv()

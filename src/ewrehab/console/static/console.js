@@ -77,7 +77,7 @@ function ewJoint() {
     f.elements[k].value = v; f.elements[k].min = rb[0]; f.elements[k].max = rb[1];
   }
 }
-async function ewStart(rom) {
+async function ewStart(rom, calibrateFirst) {
   const f = document.getElementById("setup");
   const body = {joint: f.querySelector("input[name=joint]:checked").value};
   if (rom) {  // the guided range-of-motion calibration: active mode over the whole range
@@ -87,8 +87,9 @@ async function ewStart(rom) {
     for (const el of f.querySelectorAll("input[type=number][name]")) {
       if (el.value !== "") body[el.name] = Number(el.value);
     }
+    if (calibrateFirst) body.calibrate_first = true;  // holds in "ready" until Start training
   }
-  const btn = document.getElementById(rom ? "rom" : "start");
+  const btn = document.getElementById(rom ? "rom" : (calibrateFirst ? "calibrate" : "start"));
   btn.disabled = true;
   ewBanner(M("setup.starting"), false);
   try {
@@ -155,6 +156,7 @@ function ewLive(hz) {
     $("live-loop").textContent = M("live.loop_text", {err_us: d.period_err_us.toFixed(0), overruns: d.overruns});
     $("pause").disabled = d.state !== "training";
     $("resume").disabled = d.state !== "paused";
+    $("train").hidden = d.state !== "ready";
     $("stop").disabled = d.ended || d.state === "stopped" || d.state === "fault";
     if (d.t !== lastT && !d.ended && d.state !== "idle") { push(d); frames++; lastT = d.t; }
     if (d.time_to_stop_ms !== null && window.ewEstopT0 !== null && !window.ewEstopResult) {

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import socket
 import subprocess
 import sys
@@ -19,6 +20,15 @@ pytest.importorskip("uvicorn")
 
 # A quick session: the shortest calibration (rest only), real time.
 QUICK = {"rest_s": 0.7, "contractions": 0}
+# Real-time sessions on a shared test machine: a busy neighbour (or numba loading its caches in
+# another process) can stall a tick for tens of ms, which the default limits rightly fault; these
+# tests are about the console, so its sessions get limits that such a stall does not trip.
+def relaxed_config() -> str:
+    """The default configuration file with those two limits at 1000 ms."""
+    from ewrehab.runtime.config import default_toml
+
+    text = re.sub(r"^input_max_age_ms = [0-9.]+", "input_max_age_ms = 1000.0", default_toml(), flags=re.M)
+    return re.sub(r"^overrun_fault_ms = [0-9.]+", "overrun_fault_ms = 1000.0", text, flags=re.M)
 
 
 def free_port() -> int:
@@ -50,8 +60,11 @@ class ConsoleServer:
         self.base = f"http://{'127.0.0.1' if host in ('0.0.0.0', '::') else host}:{self.port}"
         exe = str(Path(sys.executable).with_name("ewrehab"))
         self.log = open(data.parent / f"console-{self.port}.log", "w")
+        config = data.parent / f"console-{self.port}.toml"
+        config.write_text(relaxed_config())
         self.proc = subprocess.Popen([exe, "console", "--port", str(self.port), "--host", host, "--data-dir", str(data),
-                                      *args], stdout=self.log, stderr=subprocess.STDOUT, env={**os.environ, **(env or {})})
+                                      "--config", str(config), *args], stdout=self.log, stderr=subprocess.STDOUT,
+                                     env={**os.environ, **(env or {})})
         deadline = time.monotonic() + 120
         while time.monotonic() < deadline:
             if self.proc.poll() is not None:

@@ -30,7 +30,8 @@ async function ewEstop() {
   window.ewEstopResult = null;
   try {
     const d = await ewPost("/api/session/estop");
-    ewBanner(d.message, true);
+    // the live page may already show the safe stop with its time (it can arrive before this reply)
+    if (!window.ewEstopResult) ewBanner(d.message, true);
   } catch (e) { window.ewEstopT0 = null; }
 }
 

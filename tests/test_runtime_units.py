@@ -257,3 +257,16 @@ def test_runtime_safety_and_hardware_import_only_downwards():
             text = f.read_text()
             for b in banned:
                 assert f"from ..{b}" not in text and f"ewrehab.{b}" not in text, (f, b)
+
+
+@pytest.mark.parametrize("call", ["command", "reference"])
+def test_a_wrongly_shaped_command_or_target_is_refused_before_the_kernel_reads_it(call):
+    from ewrehab.errors import UserInputError
+
+    s = _sup()
+    z = np.zeros(3)
+    with pytest.raises(UserInputError, match="must have shape"):
+        if call == "command":
+            s.check_command(0.0, np.zeros(2))
+        else:
+            s.check_reference(0.0, np.zeros(2), z, z)

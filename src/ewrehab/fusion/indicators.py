@@ -155,13 +155,20 @@ class LeadMeter:
         self.measured.step(measured_n)
         self.n += 1
 
+    @staticmethod
+    def undefined() -> dict:
+        """The keys of :meth:`result` where the lead is not defined (no sEMG): no figure, no cycle."""
+        return {"lead_time_s": None, "start_lead_s": None, "end_lead_s": None, "cycles": 0, "false_onsets": 0}
+
     def result(self) -> dict:
         """Mean lead and its start and end parts (s; None without a matched cycle), matched
         cycles, and false onsets (fused segments with no force-only counterpart)."""
         t_end = self.n / self.fs_hz
         fused = segments_from_events(self.fused.events, t_end)
         leads = cycle_leads(fused, segments_from_events(self.measured.events, t_end))
-        mean = (lambda f: float(np.mean([f(c) for c in leads])) if leads else None)  # noqa: E731
-        return {"lead_time_s": mean(lambda c: c.lead_s), "start_lead_s": mean(lambda c: c.start_lead_s),
-                "end_lead_s": mean(lambda c: c.end_lead_s), "cycles": len(leads),
-                "false_onsets": len(fused) - len(leads)}
+        out = self.undefined() | {"cycles": len(leads), "false_onsets": len(fused) - len(leads)}
+        if leads:
+            out["lead_time_s"] = float(np.mean([c.lead_s for c in leads]))
+            out["start_lead_s"] = float(np.mean([c.start_lead_s for c in leads]))
+            out["end_lead_s"] = float(np.mean([c.end_lead_s for c in leads]))
+        return out

@@ -191,11 +191,6 @@ class Session:
         self.source = self._reference_source()
         self.loop = self._loop(robot_chain(self.chain_config, self.geometry))
         self.reps = RepetitionCounter(*self.range[self.j])
-        # Eq 31 for the session: the joint's fused force against its measured force, per training tick
-        det = self.loop.chain.detectors[self.j]
-        self.lead = None if cfg.backend.source("emg") == "none" else LeadMeter(
-            s.rate_hz, threshold=det.threshold, hysteresis=det.hysteresis, min_duration_ms=det.min_duration_ms,
-            bidirectional=det.bidirectional)
         self.snapshot = snapshot
         self.folder = Path(folder)
         self.writer = SessionWriter(self.folder, streams(self.dev.emg.rate_hz, self.dev.force.rate_hz, s.rate_hz),
@@ -230,6 +225,11 @@ class Session:
         self._n_cal = self._n_rest = 0
         self._cal_f = np.zeros((rest_n, 3))
         self._emg_none = cfg.backend.source("emg") == "none"
+        # Eq 31 for the session: the joint's fused force against its measured force, per training tick
+        det = self.loop.chain.detectors[self.j]
+        self.lead = None if self._emg_none else LeadMeter(
+            s.rate_hz, threshold=det.threshold, hysteresis=det.hysteresis, min_duration_ms=det.min_duration_ms,
+            bidirectional=det.bidirectional)
         self._emg1 = np.zeros((1, k))
         self._zero_blk = np.zeros((1, k))
         self._no_emg = self._zero_blk[:0]
@@ -669,7 +669,8 @@ class Session:
         metrics = {"repetitions": self.reps.count,
                    "range_reached_deg": ([math.degrees(self.reps.q_min), math.degrees(self.reps.q_max)]
                                          if math.isfinite(self.reps.q_min) else None),
-                   **(self.lead.result() if self.lead is not None else {"lead_time_s": None}), "lambda": None, "time_to_safe_stop_ms": stop_ms,
+                   **(self.lead.result() if self.lead is not None else LeadMeter.undefined()),
+                   "lambda": None, "time_to_safe_stop_ms": stop_ms,
                    "warnings": describe(sup.warnings_seen, WARNINGS), "force_only": bool(self.loop.force_only),
                    "emg_chain": {"rate_hz": self.emg_rate_hz, "samples": self._emg_chain,
                                  "received_in_training": self._emg_training, "gaps": self._gaps},

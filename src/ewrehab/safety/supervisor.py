@@ -35,6 +35,7 @@ import math
 import numpy as np
 from numba import njit
 
+from ..arrays import vector
 from ..sensing.force_torque import force_torque_tick
 from .codes import F_CMD, FAULTS, W_CLIP, W_EMG_BAD, W_EMG_STALE, describe
 from .limits import SafetyLimits
@@ -260,10 +261,12 @@ class Supervisor:
         reported torque ``tau_actual`` (N*m) beyond the motor torque limit, or a non-finite target
         is a fault. Once tripped the target stays where it was (the drives stop there)."""
         out = self._ref_out
+        q = vector(q, 3, "joint angles")
         if self.tripped:
             if self._ref_st[3] == 0.0:
                 out[:] = q
             return out
+        q_ref, tau_actual = vector(q_ref, 3, "position target"), vector(tau_actual, 3, "drive torque actual")
         fault, warn = reference_check_tick(q_ref, q, tau_actual, self._ref_st, self._step_max, self._follow_max,
                                            self._tau_max, out)
         self.faults |= fault
@@ -295,7 +298,7 @@ class Supervisor:
         ramp once tripped (``tau`` may then be None). A non-finite command trips the stop."""
         out = self._out
         if not self.tripped:
-            code = command_check_tick(tau, self._tau_max, out)
+            code = command_check_tick(vector(tau, 3, "motor torque command"), self._tau_max, out)
             if code == 2:
                 self.faults |= F_CMD
                 self._trip(now, F_CMD, describe(F_CMD, FAULTS))

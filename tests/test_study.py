@@ -204,3 +204,11 @@ def test_a_tracking_subject_on_the_twin_matches_mujoco(tmp_path):
     assert rows["mujoco"].keys() == rows["twin"].keys()
     for k, e in rows["mujoco"].items():
         assert rows["twin"][k] == pytest.approx(e, rel=0.1, abs=0.005), k
+
+
+def test_cli_out_that_is_a_file_is_refused_and_left_as_it_was(tmp_path):
+    f = tmp_path / "results.csv"
+    f.write_text("kept\n")
+    r = runner.invoke(app, ["study", "--quick", "--subjects", "1", "--out", str(f)])
+    assert r.exit_code == 2 and "is a file, not a study folder" in r.stderr, r.output
+    assert f.read_text() == "kept\n"

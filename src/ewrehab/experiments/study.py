@@ -223,6 +223,8 @@ class Study:
     def __init__(self, config: StudyConfig, out: str | Path) -> None:
         self.config = config
         self.out = Path(out)
+        if self.out.exists() and not self.out.is_dir():
+            raise UserInputError(f"--out {self.out} is a file, not a study folder; choose a folder")
         self.specs = population(config.subjects, config.seed, config.profiles)
         self.options: dict | None = None
         self.done: dict[int, dict] = {}

@@ -27,7 +27,8 @@ class SafetyLimits(ValidatedModel):
     tau_max_nm: tuple[float, float, float] = Field((25.0, 6.0, 6.0))
     interaction_max_nm: tuple[float, float, float] = Field((15.0, 5.0, 5.0))
     following_error_rad: tuple[float, float, float] = Field(
-        (0.35, 0.35, 0.35), description="drives with their own position loop (CSP): |target - q| beyond is a fault")
+        (0.35, 0.35, 0.35), description="drives with their own position loop (CSP): |target - q| beyond is a fault, rad; "
+                                 "our choice, not the paper's: 20 deg, 0.12 s of lag at the elbow's 3 rad/s limit")
     force_range_n: float = Field(500.0, gt=0.0, description="rated range of the force sensor, N per axis")
     input_max_age_ms: float = Field(20.0, gt=0.0, le=1000.0,
                                     description="watchdog: an older force or joint state is a fault; older sEMG: force-only")

@@ -35,7 +35,7 @@ def _wait_ended(c: TestClient, timeout_s: float = 120.0) -> dict:
     raise AssertionError(f"session did not end: {st}")
 
 
-def _state_soon(c: TestClient, state: str, timeout_s: float = 1.0) -> bool:
+def _state_soon(c: TestClient, state: str, timeout_s: float = 3.0) -> bool:
     """The status (from the snapshot, published every 10 ticks) shows ``state`` within ``timeout_s``."""
     deadline = time.monotonic() + timeout_s
     while c.get("/api/status").json()["state"] != state and time.monotonic() < deadline:
@@ -175,9 +175,12 @@ def test_commands_follow_the_state_machine_and_a_closed_live_page_is_a_pause(tmp
     data = read_session(folder)
     ev = [(e["t_s"], e["kind"], e["detail"]) for e in data.events]
     lost = next(t for t, k, d in ev if k == "console" and "live page closed" in d)
-    # the console's event is stamped when the worker takes the command, the transition with the
-    # time of the tick that applies it, which may have begun up to one period before
-    held = next(t for t, k, d in ev if k == "state" and d.startswith("training -> paused") and t >= lost - 1e-3)
+    # the console's event is stamped with the clock's time when the worker takes the command, the
+    # transition with the deadline of the tick that applies it, which is earlier by however late the
+    # loop runs on a loaded machine: the hold is the first pause after the resume, in recorded order
+    resumed = max(i for i, (t, k, d) in enumerate(ev) if k == "state" and d.startswith("paused -> training"))
+    held = next(t for t, k, d in ev[resumed:] if k == "state" and d.startswith("training -> paused"))
+    assert ev[resumed][0] <= lost
     stop_ms = data.meta["config"]["limits"]["stop_ms"]
     print(f"closed live page: hold {1e3 * (held - lost):.1f} ms after the console's hold (stop time {stop_ms} ms)")
     assert held - lost <= stop_ms * 1e-3

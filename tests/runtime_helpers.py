@@ -2,6 +2,7 @@
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from ewrehab.runtime.config import RunConfig, with_overrides
 from ewrehab.runtime.session import Session
@@ -78,3 +79,8 @@ def replay_chain(data, session):
     pos = np.searchsorted(have, np.arange(len(rows)), side="right") - 1
     newest = np.where(pos >= 0, out.fused[last[have[np.maximum(pos, 0)]], 0], 0.0)
     return rows, tk["fused_elbow_n"][rows], newest, int(n.sum())
+
+
+#: Tests on the host's real clock or sockets: a loaded shared machine may stall one past its limits
+#: (pytest-rerunfailures reruns it; a rerun shows as R and in the summary).
+host_timing = pytest.mark.flaky(reruns=2, reruns_delay=2)

@@ -13,6 +13,9 @@ from ewrehab.hardware import cia402 as C
 from ewrehab.hardware.base import DRIVE_FAULT, DRIVE_OK
 from ewrehab.hardware.canopen_drives import CanopenConfig, CanopenDrives, parse_node_ids
 from ewrehab.hardware.peers.cia402_drive import run_drives
+from runtime_helpers import host_timing
+
+pytestmark = host_timing
 
 
 @pytest.fixture

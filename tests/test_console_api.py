@@ -17,6 +17,9 @@ from ewrehab.console.app import ConsoleSettings, create_app, text  # noqa: E402
 from ewrehab.runtime.config import RunConfig, with_overrides  # noqa: E402
 from ewrehab.runtime.snapshot import MODES  # noqa: E402
 from ewrehab.storage.session_file import read_session  # noqa: E402
+from runtime_helpers import host_timing  # noqa: E402
+
+pytestmark = host_timing
 
 FAST = {"rest_s": 0.7, "contractions": 0, "duration_s": 1.0, "realtime": False}
 

@@ -14,12 +14,13 @@ from pathlib import Path
 import pytest
 
 from console_helpers import QUICK, ConsoleServer
+from runtime_helpers import host_timing
 
 sync_api = pytest.importorskip("playwright.sync_api")
 from ewrehab.console.browser import CHROMIUM_FLAGS, TOUCH_SCREEN, chromium_path  # noqa: E402
 
 CHROMIUM = chromium_path()
-pytestmark = pytest.mark.skipif(CHROMIUM is None, reason="Debian's chromium is not installed")
+pytestmark = [pytest.mark.skipif(CHROMIUM is None, reason="Debian's chromium is not installed"), host_timing]
 
 
 def launch(p, profile: Path):

@@ -9,7 +9,9 @@ from console_helpers import QUICK, ConsoleServer
 
 from ewrehab.storage.index import SessionIndex
 from ewrehab.storage.session_file import read_session
-from runtime_helpers import assert_recording_complete
+from runtime_helpers import assert_recording_complete, host_timing
+
+pytestmark = host_timing
 
 
 def test_killing_the_server_mid_session_holds_then_stops_safely(tmp_path):

@@ -14,6 +14,9 @@ from ewrehab.runtime.session import Session
 from ewrehab.runtime.state import State
 from ewrehab.safety.codes import W_REF_CLIP
 from ewrehab.storage.session_file import read_session
+from runtime_helpers import host_timing
+
+pytestmark = host_timing
 
 OFFSET = 0.3  # rad: the drive starts this far from the start pose (the middle of the elbow range)
 

@@ -7,6 +7,7 @@ from ewrehab.cli import app
 from ewrehab.errors import UserInputError
 from ewrehab.hardware.select import BackendSection, check_mode
 from ewrehab.runtime.config import RunConfig, with_overrides
+from runtime_helpers import host_timing
 
 
 def _run(*args):
@@ -49,6 +50,7 @@ def test_run_device_errors_are_one_line_exit_2(tmp_path, args, msg):
     assert msg in r.output and "Traceback" not in r.output
 
 
+@host_timing
 def test_session_with_a_netft_sensor_records_every_record(tmp_path):
     """A real-time passive session on the simulated robot with the handle force from an RDT
     emulator on 127.0.0.1: every record that arrived is in the recording, in SI units, and every

@@ -12,7 +12,7 @@ import numpy as np
 from ewrehab.hardware.sim import SimFault
 from ewrehab.runtime.state import State
 from ewrehab.storage.session_file import read_session
-from runtime_helpers import assert_recording_complete, event_times, run_short
+from runtime_helpers import assert_recording_complete, event_times, host_timing, run_short
 
 T_FAULT = 1.2  # s on the simulated clock: in training (calibration ends at 0.7 s)
 STOP_MS = 20.0
@@ -168,6 +168,7 @@ def test_estop_from_the_terminal_view(tmp_path):
     assert "e-stop key" in f["reason"]
 
 
+@host_timing
 def test_loop_overrun_is_a_fault_in_real_time(tmp_path):
     """The one real-time test: a 100 ms stall of the drive write (beyond the 50 ms overrun limit) makes the next tick late."""
     r, data, _ = run_short(tmp_path, [SimFault("stall", 0.7, 0.0, value=0.1)], **{

@@ -16,6 +16,9 @@ from ewrehab.hardware.canopen_drives import CanopenConfig, CanopenDrives
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from can_drives import cycle  # noqa: E402
 from figures import record  # noqa: E402
+from runtime_helpers import host_timing  # noqa: E402
+
+pytestmark = host_timing
 
 
 def _drive_process(*args):

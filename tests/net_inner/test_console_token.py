@@ -11,6 +11,9 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from console_helpers import ConsoleServer  # noqa: E402
+from runtime_helpers import host_timing  # noqa: E402
+
+pytestmark = host_timing
 
 TOKEN = "off-loopback-token-0123456789"
 

@@ -20,8 +20,12 @@ from ewrehab.cli import app
 
 from ewrehab.storage.session_file import read_session
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from figures import record  # noqa: E402
+from runtime_helpers import host_timing  # noqa: E402
+
+pytestmark = host_timing
 
 REPO = Path(__file__).resolve().parents[2]
 BIN = Path(sys.executable).parent

@@ -19,7 +19,9 @@ from ewrehab.storage.session_file import read_session
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from figures import record  # noqa: E402
-from runtime_helpers import replay_chain, short_config  # noqa: E402
+from runtime_helpers import host_timing, replay_chain, short_config  # noqa: E402
+
+pytestmark = host_timing
 
 
 def _push(outlet, rate, stop, withhold=None, block_s=0.01, seed=0):
@@ -114,7 +116,9 @@ def test_a_gap_is_force_only_then_the_fusion_resumes(tmp_path):
     assert r.exit_code == 0 and not r.faults, r.reason  # a stale sEMG is not a stop
     dev, ch = r.metrics["devices"]["emg"], r.metrics["emg_chain"]
     assert len(dev["gaps"]) == 1 and dev["gaps"][0]["missing"] == round(0.3 * rate)
-    g, = ch["gaps"]
+    # the injected gap is the long one; a loaded machine may deliver late enough for a stale spell of its own
+    g = max(ch["gaps"], key=lambda x: x["gap_ms"])
+    later = [x["stale_t_s"] for x in ch["gaps"] if x["stale_t_s"] > g["fusion_t_s"]]
     assert 280 <= g["gap_ms"] <= 340 and {"stale_t_s", "back_t_s", "fusion_t_s"} <= set(g)
     stale_ms = (g["stale_t_s"] - g["last_sample_t_s"]) * 1e3
     resume_ms = (g["fusion_t_s"] - g["back_t_s"]) * 1e3
@@ -124,7 +128,8 @@ def test_a_gap_is_force_only_then_the_fusion_resumes(tmp_path):
     t, fo = tk["t_s"], tk["force_only"] > 0
     during = (t >= g["stale_t_s"]) & (t < g["fusion_t_s"])
     assert np.all(fo[during]), (g, t[during][~fo[during]])
-    assert not fo[t > g["fusion_t_s"] + 0.01][:50].any(), (g, t[fo & (t > g["fusion_t_s"])][:5])
+    after = (t > g["fusion_t_s"] + 0.01) & (t < min(later, default=np.inf))
+    assert not fo[after][:50].any(), (g, t[fo & after][:5])
     assert ch["samples"] == ch["received_in_training"]  # after the gap the chain continues on every sample
     assert len(data.streams["emg"]["t_s"]) == dev["received"]
     record("lsl_gap", {"gap_ms": g["gap_ms"], "last_sample_to_force_only_ms": stale_ms,

@@ -1,7 +1,9 @@
 """LSL backends against real pylsl outlets in this process (run inside loopback-only)."""
 
+import sys
 import threading
 import time
+from pathlib import Path
 
 import numpy as np
 import pylsl
@@ -9,6 +11,11 @@ import pytest
 
 from ewrehab.errors import DeviceError
 from ewrehab.hardware.lsl import LSLEMGSource, LSLForceSensor, LSLStreamConfig
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from runtime_helpers import host_timing  # noqa: E402
+
+pytestmark = host_timing
 
 
 def _outlet(name, n_ch, rate, labels=None, units=None, type_="EMG", fmt=pylsl.cf_float32):

@@ -43,7 +43,7 @@ def empty_loop(kind: str, fifo: bool, seconds: float, rate_hz: float) -> dict:
     period = 1.0 / rate_hz
     n = int(seconds * rate_hz)
     rt = realtime_setup(True, LOOP_CPU) if fifo else {"sched": "SCHED_OTHER", "affinity": "none"}
-    clock = TickClock(period, True, n, spin_s=200e-6 if kind == "spin" else 0.0)
+    clock = TickClock(period, True, spin_s=200e-6 if kind == "spin" else 0.0)
     with frozen_gc():
         clock.start()
         for _ in range(n):

@@ -12,7 +12,7 @@ from typer.testing import CliRunner
 from ewrehab.cli import app
 from ewrehab.errors import UserInputError
 from ewrehab.plant.dynamics import PlantParams
-from ewrehab.runtime.clock import TickClock, period_stats
+from ewrehab.runtime.clock import TickClock, TimingHistogram
 from ewrehab.runtime.config import RunConfig, default_toml, load_config, with_overrides
 from ewrehab.runtime.snapshot import IDX, Snapshot
 from ewrehab.runtime.state import SessionStateMachine, State
@@ -206,13 +206,32 @@ def test_non_finite_command_trips():
 # --- clock, state machine, snapshot --------------------------------------------------------------
 
 def test_clock_off_counts_simulated_time():
-    c = TickClock(DT, realtime=False, max_ticks=10)
+    c = TickClock(DT, realtime=False)
     c.start()
     ts = [c.wait() for _ in range(5)]
     np.testing.assert_allclose(ts, DT * np.arange(1, 6))
-    assert c.stats()["ticks"] == 5 and c.stats()["max_us"] == 0.0
-    st = period_stats(np.array([1e-6, 2e-6, -3e-6]), 1)
-    assert st["max_us"] == pytest.approx(3.0) and st["overruns"] == 1
+    assert c.stats()["ticks"] == 5 and c.stats()["max_us"] == 0.0 and c.stats()["p99_us"] == 0.0
+
+
+def test_timing_statistics_cover_every_tick_within_one_percent():
+    """However long a session waits (READY, PAUSED), the statistics cover every tick in fixed memory."""
+    rng = np.random.default_rng(3)
+    x = np.concatenate([rng.lognormal(np.log(20e-6), 1.0, 300_000), [-3e-6, 0.0, 2e-9, 0.051]])  # s
+    h = TimingHistogram()
+    for v in x:
+        h.add(v)
+    a = np.abs(x)
+    assert h.n == len(x) and h.max_s == a.max() and h.counts.nbytes < 20_000
+    for q, got in zip((50, 99, 99.9, 100), h.percentiles((50, 99, 99.9, 100))):
+        exact = np.percentile(a, q, method="inverted_cdf")
+        assert exact <= got <= 1.0101 * exact, (q, got, exact)
+    assert np.isnan(TimingHistogram().percentiles((50,))[0])
+    # a period error far beyond the planned length of a session still counts
+    c = TickClock(DT, realtime=False)
+    c.start()
+    for _ in range(250_000):
+        c.wait()
+    assert c.stats()["ticks"] == 250_000
 
 
 def test_state_machine_records_transitions_and_refuses_illegal_ones():

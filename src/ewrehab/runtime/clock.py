@@ -14,22 +14,57 @@ from __future__ import annotations
 
 import contextlib
 import gc
+import math
 import os
 import time
+from collections.abc import Sequence
 
 import numpy as np
 
 
-class TickClock:
-    """Deadlines every ``period_s``; ``errors_s`` keeps the period error of every tick (s,
-    preallocated for ``max_ticks``), ``overruns`` counts overruns."""
+class TimingHistogram:
+    """Running statistics of a duration (s) over any number of ticks in fixed memory: exact count
+    and max, percentiles from log-spaced bins 1 % wide from 10 ns to 100 s (a percentile is its
+    bin's upper edge, so at most 1 % high; below 10 ns counts as 10 ns)."""
 
-    def __init__(self, period_s: float, realtime: bool, max_ticks: int, spin_s: float = 200e-6) -> None:
+    LO_S, HI_S, BINS = 1e-8, 1e2, 2316  # (HI/LO) ** (1/BINS) = 1.01
+
+    def __init__(self) -> None:
+        self.counts = np.zeros(self.BINS + 1, dtype=np.int64)
+        self._inv = self.BINS / math.log(self.HI_S / self.LO_S)
+        self.n = 0
+        self.max_s = 0.0
+
+    def add(self, x_s: float) -> None:
+        """One value (s; its magnitude is kept)."""
+        a = abs(x_s)
+        i = int(math.log(a / self.LO_S) * self._inv) + 1 if a > self.LO_S else 0
+        self.counts[min(i, self.BINS)] += 1
+        self.n += 1
+        if a > self.max_s:
+            self.max_s = a
+
+    def percentiles(self, qs: Sequence[float]) -> list[float]:
+        """The ``qs`` (0-100) percentiles (s); nan when empty."""
+        if self.n == 0:
+            return [math.nan for _ in qs]
+        cum = np.cumsum(self.counts)
+        out = []
+        for q in qs:
+            i = int(np.searchsorted(cum, max(1.0, math.ceil(q / 100.0 * self.n))))
+            out.append(min(self.LO_S * math.exp(i / self._inv), self.max_s))
+        return out
+
+
+class TickClock:
+    """Deadlines every ``period_s``; ``errors`` keeps the statistics of every tick's period error
+    (a :class:`TimingHistogram`, however long the session waits), ``overruns`` counts overruns."""
+
+    def __init__(self, period_s: float, realtime: bool, spin_s: float = 200e-6) -> None:
         self.period_s = period_s
         self.realtime = realtime
         self.spin_s = spin_s
-        self.errors_s = np.zeros(max(1, max_ticks))
-        self.n = 0
+        self.errors = TimingHistogram()
         self.overruns = 0
         self.late_s = 0.0
         self._k = 0
@@ -39,7 +74,7 @@ class TickClock:
         """Time zero is now; the first deadline is one period ahead."""
         self._t0 = time.perf_counter()
         self._k = 0
-        self.n = 0
+        self.errors = TimingHistogram()
         self.overruns = 0
 
     def now(self) -> float:
@@ -69,25 +104,15 @@ class TickClock:
                 self.overruns += 1
                 self._k += int(self.late_s / p)  # skip the missed deadlines
             t = t_abs - self._t0
-        if self.n < len(self.errors_s):
-            self.errors_s[self.n] = self.late_s
-            self.n += 1
+        self.errors.add(self.late_s)
         return t
 
     def stats(self) -> dict[str, float]:
         """Period error median, p99, p99.9 and max (µs), overruns and ticks."""
-        return period_stats(self.errors_s[:self.n], self.overruns)
-
-
-def period_stats(errors_s: np.ndarray, overruns: int) -> dict[str, float]:
-    """Median, p99, p99.9 and max of |period error| (µs) of ``errors_s`` (s)."""
-    e = np.abs(np.asarray(errors_s, dtype=np.float64)) * 1e6
-    if len(e) == 0:
-        return {"ticks": 0, "overruns": overruns, "median_us": float("nan"), "p99_us": float("nan"),
-                "p999_us": float("nan"), "max_us": float("nan")}
-    med, p99, p999 = np.percentile(e, [50, 99, 99.9])
-    return {"ticks": int(len(e)), "overruns": int(overruns), "median_us": float(med), "p99_us": float(p99),
-            "p999_us": float(p999), "max_us": float(e.max())}
+        h = self.errors
+        med, p99, p999 = (1e6 * v for v in h.percentiles((50, 99, 99.9)))
+        return {"ticks": int(h.n), "overruns": int(self.overruns), "median_us": med, "p99_us": p99,
+                "p999_us": p999, "max_us": 1e6 * h.max_s if h.n else math.nan}
 
 
 def realtime_setup(fifo: bool, cpu: int, priority: int = 50) -> dict[str, str]:

@@ -43,7 +43,7 @@ from ..safety.supervisor import Supervisor
 from ..sensing.emg_force import QuadraticForceModel
 from ..sensing.force_torque import ForceTorqueConverter, pack_params
 from ..storage.session_file import SessionWriter, StreamSpec
-from .clock import TickClock, frozen_gc, realtime_restore, realtime_setup
+from .clock import TickClock, TimingHistogram, frozen_gc, realtime_restore, realtime_setup
 from .config import RunConfig
 from .snapshot import IDX, MODES, Snapshot
 from .state import SessionStateMachine, State, Transition
@@ -169,8 +169,7 @@ class Session:
         self.cal_n = (rest_n, int(round(contr_s / self.dt)))
         self.train_n = int(round(s.duration_s / self.dt))
         self.hold_after_n = max(1, int(round(hold_after_stop_s / self.dt)))
-        max_ticks = sum(self.cal_n) + self.train_n + 2 * self.hold_after_n + 1000
-        self.clock = TickClock(self.dt, s.realtime, max_ticks)
+        self.clock = TickClock(self.dt, s.realtime)
         self.plant_params = PlantParams(fs_hz=s.rate_hz)
         self.robot = SimRobot(s.joint, self.q0, self.clock.now, seed=cfg.backend.seed, plant_params=self.plant_params,
                               faults=faults)
@@ -215,7 +214,7 @@ class Session:
         self._k_state = 0
         self._safe_ticks = 0
         self._trip_handled = False
-        self._compute_us = np.zeros(max_ticks)
+        self._compute = TimingHistogram()  # every tick's compute time, however long the session waits
         self.faults: list[dict] = []
         k = self.dev.emg.n_channels
         # calibration sEMG at the stream's rate (room for twice the nominal count), the force per tick
@@ -469,8 +468,7 @@ class Session:
         sc[6] = (c1 - c0) * 1e6
         sc[7] = (time.perf_counter() - c0) * 1e6
         sc[8] = len(raw)  # sEMG samples this tick delivered (to the chain unless force-only)
-        if self._n < len(self._compute_us):
-            self._compute_us[self._n] = sc[6]
+        self._compute.add(c1 - c0)
         fill_tick_row(self._tick_buf.next_row(), sc, d.q, d.qd, ref.q, ref.qd, self._tau_ctrl, cmd, d.tau,
                       lp.tau_h, lp.fused, lp.measured)
         if emg_new:
@@ -662,10 +660,9 @@ class Session:
         if self.sm.state is not State.FAULT:
             self.sm.to(State.STOPPED, t, sup.trip_reason or "ended")
         timing = self.clock.stats()
-        cu = self._compute_us[:min(self._n, len(self._compute_us))]
-        if len(cu):
-            timing["compute_median_us"], timing["compute_p99_us"] = (float(v) for v in np.percentile(cu, [50, 99]))
-            timing["compute_max_us"] = float(cu.max())
+        if self._compute.n:
+            timing["compute_median_us"], timing["compute_p99_us"] = (1e6 * v for v in self._compute.percentiles((50, 99)))
+            timing["compute_max_us"] = 1e6 * self._compute.max_s
         metrics = {"repetitions": self.reps.count,
                    "range_reached_deg": ([math.degrees(self.reps.q_min), math.degrees(self.reps.q_max)]
                                          if math.isfinite(self.reps.q_min) else None),

@@ -231,6 +231,7 @@ class Session:
             bidirectional=det.bidirectional)
         self._emg1 = np.zeros((1, k))
         self._zero_blk = np.zeros((1, k))
+        self._zeros_cal = np.zeros((64, k))  # calibration's stand-in for unusable sEMG (grown if a tick brings more)
         self._no_emg = self._zero_blk[:0]
         self._emg_latched = False
         # a tick without a new sample is normal for an input delivered in blocks (LSL chunks, UDP
@@ -440,7 +441,7 @@ class Session:
             self._pause_check(t, d.q)
         else:
             if state is State.CALIBRATING:
-                self._calibrate_tick(t, raw if use_emg else np.zeros_like(raw), f.x, d.q)
+                self._calibrate_tick(t, raw if use_emg else self._zeros_for(len(raw)), f.x, d.q)
             elif state is State.PAUSED:
                 self._pause_check(t, d.q)
             elif state is State.READY and self._train_request:
@@ -528,6 +529,12 @@ class Session:
                 put_sample(buf.next_row(), t[i], x[i])
         else:
             put_sample(buf.next_row(), sample.t_s, sample.x)
+
+    def _zeros_for(self, n: int) -> np.ndarray:
+        """``n`` rows of zero sEMG (V), a view of a buffer allocated once (unless a tick brings more)."""
+        if n > len(self._zeros_cal):
+            self._zeros_cal = np.zeros((n, self._zeros_cal.shape[1]))
+        return self._zeros_cal[:n]
 
     def _pause_check(self, t: float, q: np.ndarray) -> None:
         if self.snapshot is None:

@@ -182,7 +182,8 @@ def test_commands_follow_the_state_machine_and_a_closed_live_page_is_a_pause(tmp
     # transition with the deadline of the tick that applies it, which is earlier by however late the
     # loop runs on a loaded machine: the hold is the first pause after the resume, in recorded order
     resumed = max(i for i, (t, k, d) in enumerate(ev) if k == "state" and d.startswith("paused -> training"))
-    held = next(t for t, k, d in ev[resumed:] if k == "state" and d.startswith("training -> paused"))
+    held, why = next((t, d) for t, k, d in ev[resumed:] if k == "state" and d.startswith("training -> paused"))
+    assert "live page closed" in why  # the transition says why, not only the console's event
     assert ev[resumed][0] <= lost
     stop_ms = data.meta["config"]["limits"]["stop_ms"]
     print(f"closed live page: hold {1e3 * (held - lost):.1f} ms after the console's hold (stop time {stop_ms} ms)")

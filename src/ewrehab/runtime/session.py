@@ -158,6 +158,7 @@ class Session:
         self.cfg = cfg
         self.wait_in_ready = wait_in_ready  # after calibration, hold in READY until request_training
         self._train_request = ""
+        self.pause_reason = ""  # why the next toggle of the snapshot's pause slot was made (else: the key)
         s = cfg.session
         self.dt = 1.0 / s.rate_hz
         self.j = cfg.joint_index
@@ -543,12 +544,13 @@ class Session:
         if req == self._pause_seen:
             return
         self._pause_seen = req
+        why, self.pause_reason = self.pause_reason, ""
         if self.sm.state is State.TRAINING:
             self._hold.q[:] = q
-            self.sm.to(State.PAUSED, t, "pause key")
+            self.sm.to(State.PAUSED, t, why or "pause key")
         else:
             self.loop.reset(q)
-            self.sm.to(State.TRAINING, t, "resume key")
+            self.sm.to(State.TRAINING, t, why or "resume key")
 
     def _on_trip(self, t: float, drive_reason: str) -> None:
         sup = self.supervisor

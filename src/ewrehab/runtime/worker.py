@@ -111,6 +111,7 @@ class _Commands:
     def _toggle_pause(self, want: State, reason: str) -> bool:
         s = self.s
         s.writer.event(s.clock.now(), "console", reason)
+        s.pause_reason = reason
         snap = s.snapshot
         snap.a[IDX["pause_request"]] = 1.0 - snap.a[IDX["pause_request"]]
         deadline = time.monotonic() + CONFIRM_S

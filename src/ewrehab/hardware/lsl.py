@@ -113,7 +113,8 @@ class LSLInput:
         self._last_t = None
         self._delays: list[np.ndarray] = []
         self.reads = 0  # reads that delivered samples
-        self.backlog = {"n": 0, "oldest_ms": 0.0}  # what the first of them found waiting
+        self.backlog = {"n": 0, "oldest_ms": 0.0}  # samples stamped before the first read (and the oldest's wait)
+        self._first_read: float | None = None  # loop-clock (monotonic) time of the first read, s
         self._next_correction = 0.0
 
     def start(self) -> None:
@@ -179,10 +180,17 @@ class LSLInput:
                 out[:, j] = raw[:, col] * self.scale[j]
         self._check_timing(t_stream)
         t_loop = t_stream + self.time_correction_s
-        if self.reads:
-            self._delays.append(now - t_loop)
-        else:
-            self.backlog = {"n": len(t_stream), "oldest_ms": float((now - t_loop[0]) * 1e3)}
+        if self._first_read is None:
+            self._first_read = now
+        # what waited since before the loop's first read (LSL may hand it over in several reads)
+        # is the backlog, not a delay of the loop
+        old = int(np.searchsorted(t_loop, self._first_read)) if t_loop[0] < self._first_read else 0
+        if old:
+            b = self.backlog
+            b["n"] += old
+            b["oldest_ms"] = max(b["oldest_ms"], float((now - t_loop[0]) * 1e3))
+        if old < len(t_loop):
+            self._delays.append(now - t_loop[old:])
         self.reads += 1
         self.received += len(t_stream)
         return out, t_stream, t_loop
@@ -198,8 +206,8 @@ class LSLInput:
         self._last_t = float(t[-1])
 
     def delay_stats(self) -> dict[str, float]:
-        """Sample-to-use delay on the loop clock: count, median, p99 and max (ms), from the second
-        read that delivered samples on (the first finds what waited since ``start``: ``backlog``)."""
+        """Sample-to-use delay on the loop clock: count, median, p99 and max (ms), of the samples
+        stamped after the first read (those before it waited since ``start``: ``backlog``)."""
         d = np.concatenate(self._delays) if self._delays else np.zeros(0)
         if d.size == 0:
             return {"n": 0, "median_ms": float("nan"), "p99_ms": float("nan"), "max_ms": float("nan")}

@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 
 FIELDS = ("seq", "estop_request", "pause_request", "view_ready", "t_s", "state", "mode", "joint", "force_n", "fused_n", "q_deg", "q_ref_deg",
-          "repetitions", "period_err_us", "p99_us", "overruns", "compute_us", "faults", "warnings", "force_only",
+          "repetitions", "period_err_us", "overruns", "compute_us", "faults", "warnings", "force_only",
           "time_to_stop_ms", "duration_s", "emg_env_biceps_v", "emg_env_pronator_teres_v", "emg_env_supinator_v",
           "intent_events", "intent_dir")
 MODES = ("passive", "active-assist", "active", "resistive")  # the "mode" field is an index into this

@@ -37,7 +37,17 @@ from ewrehab.sensing.envelope import ms_to_samples, sliding_rms
 from ewrehab.sensing.force_torque import HandleGeometry, torque_matrix
 from ewrehab.subject.virtual import VirtualSubject
 
-TARGET_US = 10.0
+TARGETS_US = (10.0, 2.0)  # the sensing issue's target, then the performance issue's (3 channels)
+
+
+@numba.njit(cache=True)
+def _tick_loop(fb, ib, lay, emg, f_sensor, q):
+    """``chain_tick`` once per sample from compiled code: the streaming kernel without Python dispatch
+    (it rebuilds the chain's array views from the packed buffers on every call)."""
+    flags = 0
+    for i in range(emg.shape[0]):
+        flags |= chain_mod.chain_tick(fb, ib, lay, emg[i], f_sensor[i], q[i], True)
+    return flags
 FS_HZ = 1000.0
 
 
@@ -323,6 +333,15 @@ def main(argv: list[str] | None = None) -> None:
         kern.process_block(rec.emg, f_sensor=rec.force_sensor, q=rec.q)
 
     kernel_us = best_of(block_all, repeats) / len(rec.t) * 1e6
+    ticker = new_chain(rec, cfg, model, True)
+    emg_c, fs_c, q_c = (np.ascontiguousarray(a) for a in (rec.emg, rec.force_sensor, rec.q))
+    _tick_loop(*ticker.packed, emg_c[:warm], fs_c[:warm], q_c[:warm])
+
+    def ticks_all():
+        ticker.reset()
+        _tick_loop(*ticker.packed, emg_c, fs_c, q_c)
+
+    tick_loop_us = best_of(ticks_all, repeats) / len(rec.t) * 1e6
 
     med = {v.name: float(np.median(v.ns)) / 1e3 for v in variants}
     base1, base2 = med[variants[-2].name], med[variants[-1].name]
@@ -337,18 +356,21 @@ def main(argv: list[str] | None = None) -> None:
         print(f"  {v.name:58s} {m:9.2f} {p99:8.2f} {mx:8.1f} {ratios}")
     print(f"  {'kernel only: process_block(whole run) / ticks (mean)':58s} {kernel_us:9.2f} {'':8s} {'':8s} "
           f"{base1 / kernel_us:6.0f}x {base2 / kernel_us:6.0f}x")
+    print(f"  {'kernel only: chain_tick per sample from compiled code (mean)':58s} {tick_loop_us:9.2f} {'':8s} {'':8s} "
+          f"{base1 / tick_loop_us:6.0f}x {base2 / tick_loop_us:6.0f}x")
     print(f"  same work, step (no segments) vs B1: {same_work(rec_step, rec_b1)}")
     print(f"  same work, step (no segments) vs B2: {same_work(rec_step, rec_b2)}")
     q0 = rec.q[warm]
     print(f"  numpy pose vs ewrehab torque_matrix: max |dT| "
           f"{np.abs(pose_np(q0, rec.geometry)[0] - torque_matrix(q0, rec.geometry)).max():.1e} N m/N")
-    print(f"  target <= {TARGET_US:g} us per tick on this machine:")
-    for v in variants:
-        if v.target:
-            p99 = np.percentile(v.ns, 99) / 1e3
-            verdict = ("met (median and p99)" if p99 <= TARGET_US else
-                       "met at the median, not at p99" if med[v.name] <= TARGET_US else "NOT met")
-            print(f"    {v.name:58s} {verdict}")
+    for target in TARGETS_US:
+        print(f"  target <= {target:g} us per tick on this machine:")
+        for v in variants:
+            if v.target:
+                p99 = np.percentile(v.ns, 99) / 1e3
+                verdict = ("met (median and p99)" if p99 <= target else
+                           "met at the median, not at p99" if med[v.name] <= target else "NOT met")
+                print(f"    {v.name:58s} {verdict}")
 
     # ---- 3: batch throughput --------------------------------------------------------------------
     nb = int(batch_s * FS_HZ)

@@ -38,6 +38,7 @@ from ewrehab.sensing.force_torque import HandleGeometry, torque_matrix
 from ewrehab.subject.virtual import VirtualSubject
 
 TARGETS_US = (10.0, 2.0)  # the sensing issue's target, then the performance issue's (3 channels)
+FS_HZ = 1000.0
 
 
 @numba.njit(cache=True)
@@ -48,7 +49,6 @@ def _tick_loop(fb, ib, lay, emg, f_sensor, q):
     for i in range(emg.shape[0]):
         flags |= chain_mod.chain_tick(fb, ib, lay, emg[i], f_sensor[i], q[i], True)
     return flags
-FS_HZ = 1000.0
 
 
 # --- setup -----------------------------------------------------------------------------------

@@ -1,5 +1,8 @@
 """End to end: the CLI on recordings the test makes, and on the embedded default."""
 import json
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -72,6 +75,20 @@ def test_bad_input_is_one_line_and_exit_2(recording, tmp_path, args, needle):
     assert r.exit_code == 2
     msg = r.stderr if r.stderr else r.output
     assert needle.lower() in msg.lower() and "Traceback" not in msg and len(msg.strip().splitlines()) == 1
+
+
+@pytest.mark.parametrize("args,needle", [
+    (["run", "--duration", "abc"], "invalid value for '--duration'"),
+    (["run", "--no-such-option"], "no such option: --no-such-option"),
+    (["no-such-command"], "no such command"),
+])
+def test_the_command_lines_own_usage_errors_are_one_line_and_exit_2(tmp_path, args, needle):
+    """click's parse errors through the installed entry point (the test runner above bypasses it)."""
+    exe = Path(sys.executable).with_name("ewrehab")
+    r = subprocess.run([str(exe), *args], cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and r.stdout == ""
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and needle in lines[0].lower() and "-h" in lines[0], r.stderr
 
 
 def test_bad_time_column(tmp_path):

@@ -452,8 +452,25 @@ from . import cli_hardware  # noqa: E402,F401  (registers stream-sim and devices
 
 
 def main() -> None:
-    """Console entry point."""
-    app()
+    """Console entry point. click's own usage errors (an option value of the wrong type, an unknown
+    option or command) are one line and exit code 2, as ours are."""
+    try:
+        code = app(standalone_mode=False)
+    except typer.Abort:
+        err.print("aborted", markup=False, highlight=False)
+        sys.exit(1)
+    except Exception as e:  # noqa: BLE001  (click's exceptions, or the copy of click that typer vendors)
+        kinds = {c.__name__ for c in type(e).__mro__}
+        if "ClickException" not in kinds:
+            raise
+        if "NoArgsIsHelpError" in kinds:  # `ewrehab` alone: the help is printed
+            sys.exit(2)
+        ctx = getattr(e, "ctx", None)
+        hint = f" (see {ctx.command_path} -h)" if "UsageError" in kinds and ctx is not None else ""
+        err.print(f"error: {' '.join(e.format_message().split())}{hint}", markup=False, highlight=False,
+                  soft_wrap=True)
+        sys.exit(e.exit_code)
+    sys.exit(code if type(code) is int else 0)  # typer.Exit's code; a command's return value is not one
 
 
 from . import cli_sweep  # noqa: E402,F401  (registers `ewrehab sweep`)

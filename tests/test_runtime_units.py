@@ -12,7 +12,8 @@ from typer.testing import CliRunner
 from ewrehab.cli import app
 from ewrehab.errors import UserInputError
 from ewrehab.plant.dynamics import PlantParams
-from ewrehab.runtime.clock import TickClock, TimingHistogram
+from ewrehab.runtime.clock import TickClock
+from ewrehab.timing import TimingHistogram
 from ewrehab.runtime.config import RunConfig, default_toml, load_config, with_overrides
 from ewrehab.runtime.snapshot import IDX, Snapshot
 from ewrehab.runtime.state import SessionStateMachine, State

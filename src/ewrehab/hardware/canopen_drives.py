@@ -38,6 +38,7 @@ from pydantic import Field, field_validator
 
 from ..errors import DeviceError, UserInputError
 from ..joints import JOINTS
+from ..timing import TimingHistogram
 from ..validated import ValidatedModel
 from . import cia402 as C
 from .base import DRIVE_FAULT, DRIVE_OK, DriveReading, Drives
@@ -151,8 +152,9 @@ class CanopenDrives(Drives):
         self.mode = cfg.mode
         self.position_loop = cfg.mode == "csp"
         self.syncs = 0
-        self.sync_times = np.zeros(0)
-        self._sync_log = np.zeros(1 << 16)
+        self._sync_intervals = TimingHistogram()  # between the SYNCs sent, however long the session (s)
+        self._sync_sum_s = 0.0
+        self._last_sync = 0.0
         self._stopping = False
         self._hb_timeout = cfg.heartbeat_ms * 1e-3 * cfg.heartbeat_timeout_factor
         self._target_q = np.zeros(3)
@@ -368,7 +370,7 @@ class CanopenDrives(Drives):
         """Before the first tick's state: one SYNC, and wait (up to 50 ms) for every drive's TPDOs,
         so the first reading is of now, not of the bring-up."""
         self.network.send_message(0x80, b"")
-        self._sync_log[0] = time.monotonic()
+        self._last_sync = time.monotonic()
         self.syncs = 1
         t_end = time.monotonic() + 0.05
         while any(n.tpdo_sync < 1 for n in self.nodes) and time.monotonic() < t_end:
@@ -433,8 +435,11 @@ class CanopenDrives(Drives):
                 counts = int(np.clip(round(self._target_q[n.joint] * n.per_rad), -2**31, 2**31 - 1))
                 self.network.send_message(0x200 + n.id, struct.pack("<Hi", cw, counts))
         self.network.send_message(0x80, b"")
-        if self.syncs < self._sync_log.size:
-            self._sync_log[self.syncs] = time.monotonic()
+        now = time.monotonic()
+        if self.syncs:
+            self._sync_intervals.add(now - self._last_sync)
+            self._sync_sum_s += now - self._last_sync
+        self._last_sync = now
         self.syncs += 1
 
     def _stop_cw(self) -> int:
@@ -450,13 +455,14 @@ class CanopenDrives(Drives):
                 self._target_q[:] = self.reading.q
 
     def sync_period_stats(self) -> dict[str, float]:
-        """Intervals between the SYNCs sent (us): count, median, p99, max, and the mean error."""
-        t = self._sync_log[:min(self.syncs, self._sync_log.size)]
-        d = np.diff(t) * 1e6
-        if d.size == 0:
+        """Intervals between the SYNCs sent (us), over the whole session: count, median, p99, max,
+        and the mean error (percentiles at most 1 % high: :class:`~ewrehab.timing.TimingHistogram`)."""
+        h = self._sync_intervals
+        if h.n == 0:
             return {"n": 0}
-        return {"n": int(d.size), "median_us": float(np.median(d)), "p99_us": float(np.percentile(d, 99)),
-                "max_us": float(d.max()), "mean_error_us": float(d.mean() - self.cfg.sync_period_s * 1e6)}
+        med, p99 = h.percentiles((50, 99))
+        return {"n": int(h.n), "median_us": 1e6 * med, "p99_us": 1e6 * p99, "max_us": 1e6 * h.max_s,
+                "mean_error_us": 1e6 * (self._sync_sum_s / h.n - self.cfg.sync_period_s)}
 
     def stats(self) -> dict:
         """SYNC period statistics, the largest TPDO lag, identities, the stop states and the

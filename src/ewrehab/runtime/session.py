@@ -43,7 +43,8 @@ from ..safety.supervisor import Supervisor
 from ..sensing.emg_force import QuadraticForceModel
 from ..sensing.force_torque import ForceTorqueConverter, pack_params
 from ..storage.session_file import SessionWriter, StreamSpec
-from .clock import TickClock, TimingHistogram, frozen_gc, realtime_restore, realtime_setup
+from ..timing import TimingHistogram
+from .clock import TickClock, frozen_gc, realtime_restore, realtime_setup
 from .config import RunConfig
 from .snapshot import IDX, MODES, Snapshot
 from .state import SessionStateMachine, State, Transition

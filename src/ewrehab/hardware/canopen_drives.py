@@ -372,6 +372,7 @@ class CanopenDrives(Drives):
         self.network.send_message(0x80, b"")
         self._last_sync = time.monotonic()
         self.syncs = 1
+        self._sync_intervals, self._sync_sum_s = TimingHistogram(), 0.0  # the statistics start here
         t_end = time.monotonic() + 0.05
         while any(n.tpdo_sync < 1 for n in self.nodes) and time.monotonic() < t_end:
             time.sleep(0.0002)

@@ -37,8 +37,11 @@ def test_killing_the_server_mid_session_holds_then_stops_safely(tmp_path):
     rec = read_session(row.folder)
     assert rec.complete
     ev = [(e["t_s"], e["kind"], e["detail"]) for e in rec.events]
-    lost = next(t for t, k, d in ev if k == "console" and "command channel closed" in d)
-    held = next(t for t, k, d in ev if k == "state" and d.startswith("training -> paused") and t >= lost)
+    # the console's event has the clock's time when the worker saw the pipe close; the transition
+    # has the deadline of the tick that applied it, earlier by however late a loaded machine runs
+    # the loop: the hold is the first pause recorded after the event
+    i_lost, lost = next((i, t) for i, (t, k, d) in enumerate(ev) if k == "console" and "command channel closed" in d)
+    held = next(t for t, k, d in ev[i_lost:] if k == "state" and d.startswith("training -> paused"))
     stopped = next(t for t, k, d in ev if k == "stop" and "console lost for 1 s" in d)
     stop_ms = rec.meta["config"]["limits"]["stop_ms"]
     print(f"server killed: hold {1e3 * (held - lost):.1f} ms after the worker saw its console gone; "

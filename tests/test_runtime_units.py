@@ -279,7 +279,7 @@ def test_runtime_safety_and_hardware_import_only_downwards():
                 assert f"from ..{b}" not in text and f"ewrehab.{b}" not in text, (f, b)
 
 
-@pytest.mark.parametrize("call", ["command", "reference"])
+@pytest.mark.parametrize("call", ["command", "reference", "inputs"])
 def test_a_wrongly_shaped_command_or_target_is_refused_before_the_kernel_reads_it(call):
     from ewrehab.errors import UserInputError
 
@@ -288,5 +288,7 @@ def test_a_wrongly_shaped_command_or_target_is_refused_before_the_kernel_reads_i
     with pytest.raises(UserInputError, match="must have shape"):
         if call == "command":
             s.check_command(0.0, np.zeros(2))
-        else:
+        elif call == "reference":
             s.check_reference(0.0, np.zeros(2), z, z)
+        else:
+            _check(s, q=np.zeros(2))

@@ -242,6 +242,7 @@ class Supervisor:
         whether the sEMG may drive the fusion."""
         if emg.ndim != 2 or emg.shape[1] != self.n_emg:
             raise ValueError(f"emg must be (n, {self.n_emg}), got {emg.shape}")
+        f, q, qd = vector(f, 3, "force"), vector(q, 3, "joint angles"), vector(qd, 3, "joint velocities")
         fault, warn = input_check_tick(self._par, self._ft, self.tau_interaction, self._st, self._emg_prev, self._emg_flat,
                                        now, emg, emg_t, f, f_t, f_new, q, qd, q_t, drive_fault, estop)
         fault |= extra_faults
